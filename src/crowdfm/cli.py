@@ -1,0 +1,64 @@
+"""The `crowdfm` command line. Each subcommand is a typed function parsed by tyro (one CLI library for the
+whole project); modules are imported only for the command being run, so `crowdfm --help` is instant.
+
+Errors of the `CrowdFMError` family (bad input) print as one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    # name: ("module:function", one-line help)
+    "demo": ("crowdfm.eval.demo:demo", "run the shipped planner in a crowded world and write results, trace, animation"),
+    "run": ("crowdfm.eval.runner:run", "closed-loop episodes of one planner in one world"),
+    "worlds": ("crowdfm.sim.scenario:worlds_command", "list the named worlds found on the scenario path"),
+    "planners": ("crowdfm.planning.base:planners_command", "list the registered planners"),
+    "generate-data": ("crowdfm.data.generate:generate_data", "make the expert dataset (resumable shards)"),
+    "inspect-data": ("crowdfm.data.inspect:inspect_data", "summarise an expert dataset and plot samples"),
+    "train-flow": ("crowdfm.train.flow:train_flow", "train the flow model on an expert dataset"),
+    "eval-flow": ("crowdfm.eval.flow_quality:eval_flow", "flow model quality on the validation split"),
+    "train-scorer": ("crowdfm.train.scorer:train_scorer", "train the learned scorer on human trajectories"),
+    "hlp": ("crowdfm.eval.hlp:hlp", "human-likeness (HLP) of selectors on human trajectories"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: crowdfm COMMAND [options]   (crowdfm COMMAND --help for its options)", "", "commands:"]
+    for name, (target, help_) in COMMANDS.items():
+        module = target.split(":")[0]
+        if importlib.util.find_spec(module) is not None:
+            lines.append(f"  {name:<15} {help_}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    from crowdfm.errors import CrowdFMError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS or importlib.util.find_spec(COMMANDS[name][0].split(":")[0]) is None:
+        print(f"crowdfm: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module, func = COMMANDS[name][0].split(":")
+    fn = getattr(importlib.import_module(module), func)
+    try:
+        result = tyro.cli(fn, args=rest, prog=f"crowdfm {name}")
+    except CrowdFMError as e:
+        print(f"crowdfm {name}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"crowdfm {name}: interrupted (finished work is kept; run again to resume)", file=sys.stderr)
+        return 130
+    return int(result) if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

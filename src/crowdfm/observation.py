@@ -1,0 +1,115 @@
+"""What a planner sees in one cycle, in the ego frame (robot at the origin, x forward, y left).
+
+Everything is numpy float32 with explicit masks for padded sets (DESIGN.md). The gymnasium environment
+returns ``Observation.as_dict()``; planners take an ``Observation``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from crowdfm.errors import CrowdFMError
+
+NUM_POINTS = 100
+"""default number N_pts of point-cloud points kept (the nearest after voxel downsampling)"""
+NUM_PEDS = 10
+"""default number of tracked pedestrians (the nearest)"""
+
+
+@dataclass
+class Observation:
+    points: np.ndarray
+    """(N_pts, 2) LiDAR points, ego frame, nearest first; padded rows are zero"""
+    points_mask: np.ndarray
+    """(N_pts,) bool, True where `points` is a real point"""
+    peds: np.ndarray
+    """(M, 4) tracked pedestrians (x, y, vx, vy), ego frame (velocity: world velocity rotated into ego axes)"""
+    peds_mask: np.ndarray
+    """(M,) bool, True where `peds` is a real track"""
+    heading: np.ndarray
+    """(2,) unit vector towards the subgoal, ego frame"""
+    subgoal: np.ndarray
+    """(2,) subgoal position (on the global path ~3 m ahead), ego frame"""
+    goal: np.ndarray
+    """(2,) final goal position, ego frame"""
+    velocity: np.ndarray
+    """(2,) robot velocity, ego frame (a unicycle has (v, 0))"""
+    acceleration: np.ndarray
+    """(2,) robot acceleration, ego frame"""
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = np.asarray(getattr(self, f.name))
+            setattr(self, f.name, v.astype(bool) if f.name.endswith("_mask") else v.astype(np.float32))
+        if self.points.ndim != 2 or self.points.shape[1] != 2:
+            raise CrowdFMError(f"points must have shape (N, 2), got {self.points.shape}")
+        if self.points_mask.shape != self.points.shape[:1]:
+            raise CrowdFMError(f"points_mask must have shape {self.points.shape[:1]}, got {self.points_mask.shape}")
+        if self.peds.ndim != 2 or self.peds.shape[1] != 4:
+            raise CrowdFMError(f"peds must have shape (M, 4), got {self.peds.shape}")
+        if self.peds_mask.shape != self.peds.shape[:1]:
+            raise CrowdFMError(f"peds_mask must have shape {self.peds.shape[:1]}, got {self.peds_mask.shape}")
+        for name in ("heading", "subgoal", "goal", "velocity", "acceleration"):
+            if getattr(self, name).shape != (2,):
+                raise CrowdFMError(f"{name} must have shape (2,), got {getattr(self, name).shape}")
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Observation":
+        return cls(**{f.name: d[f.name] for f in fields(cls)})
+
+    def validate_finite(self) -> None:
+        """Raise CrowdFMError naming the first field with NaN/inf among the *real* (unmasked) entries."""
+        checks = {
+            "points": self.points[self.points_mask],
+            "peds": self.peds[self.peds_mask],
+            "heading": self.heading,
+            "subgoal": self.subgoal,
+            "goal": self.goal,
+            "velocity": self.velocity,
+            "acceleration": self.acceleration,
+        }
+        for name, value in checks.items():
+            if not np.all(np.isfinite(value)):
+                raise CrowdFMError(f"observation field {name} holds non-finite values: {value.ravel()[:6].tolist()}")
+
+    def sanitized(self) -> "Observation":
+        """A copy where non-finite points and pedestrian tracks are masked out (documented behaviour of
+        every planner: a NaN LiDAR return or track is dropped, never propagated). The robot's own state
+        (heading, goal, velocity, acceleration) must be finite: that raises."""
+        pm = self.points_mask & np.all(np.isfinite(self.points), axis=1)
+        dm = self.peds_mask & np.all(np.isfinite(self.peds), axis=1)
+        out = Observation(
+            points=np.where(pm[:, None], self.points, 0.0),
+            points_mask=pm,
+            peds=np.where(dm[:, None], self.peds, 0.0),
+            peds_mask=dm,
+            heading=self.heading,
+            subgoal=self.subgoal,
+            goal=self.goal,
+            velocity=self.velocity,
+            acceleration=self.acceleration,
+        )
+        out.validate_finite()
+        return out
+
+    @classmethod
+    def empty(cls, num_points: int = NUM_POINTS, num_peds: int = NUM_PEDS, goal=(5.0, 0.0), velocity=(0.0, 0.0)) -> "Observation":
+        """An observation with no obstacles, goal straight ahead: handy for tests and examples."""
+        goal = np.asarray(goal, np.float32)
+        n = float(np.linalg.norm(goal)) or 1.0
+        return cls(
+            points=np.zeros((num_points, 2)),
+            points_mask=np.zeros(num_points, bool),
+            peds=np.zeros((num_peds, 4)),
+            peds_mask=np.zeros(num_peds, bool),
+            heading=goal / n,
+            subgoal=goal * min(1.0, 3.0 / n),
+            goal=goal,
+            velocity=np.asarray(velocity, np.float32),
+            acceleration=np.zeros(2),
+        )

@@ -1,0 +1,79 @@
+"""Differential-drive (unicycle) robot with velocity and acceleration limits (DESIGN.md "The robot")."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crowdfm.errors import ConfigError, CrowdFMError
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    radius: float = 0.3
+    """body radius in m (wall collision when a wall is closer than this)"""
+    v_max: float = 1.0
+    """maximum forward speed, m/s (no reversing)"""
+    omega_max: float = 1.5
+    """maximum turn rate, rad/s"""
+    a_max: float = 1.0
+    """maximum linear acceleration / deceleration, m/s^2"""
+    alpha_max: float = 3.0
+    """maximum angular acceleration, rad/s^2"""
+
+    def __post_init__(self):
+        for name in ("radius", "v_max", "omega_max", "a_max", "alpha_max"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"RobotConfig.{name} must be a positive finite number, got {v!r}")
+
+
+class Robot:
+    """State (x, y, theta, v, omega) in the world frame; `step` applies a command within the limits."""
+
+    def __init__(self, config: RobotConfig = RobotConfig(), pose=(0.0, 0.0, 0.0)):
+        self.config = config
+        self.reset(pose)
+
+    def reset(self, pose=(0.0, 0.0, 0.0)) -> None:
+        self.pose = np.asarray(pose, dtype=np.float64).copy()  # (3,) x, y, theta
+        self.v = 0.0
+        self.omega = 0.0
+        self.accel = 0.0
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:2]
+
+    @property
+    def velocity_world(self) -> np.ndarray:
+        """(2,) world-frame velocity."""
+        c, s = np.cos(self.pose[2]), np.sin(self.pose[2])
+        return np.array([self.v * c, self.v * s])
+
+    def clip_command(self, v_cmd: float, omega_cmd: float, dt: float) -> tuple[float, float]:
+        """The command the robot can realise within its speed and acceleration limits over dt."""
+        cfg = self.config
+        v = float(np.clip(v_cmd, 0.0, cfg.v_max))
+        w = float(np.clip(omega_cmd, -cfg.omega_max, cfg.omega_max))
+        v = float(np.clip(v, self.v - cfg.a_max * dt, self.v + cfg.a_max * dt))
+        w = float(np.clip(w, self.omega - cfg.alpha_max * dt, self.omega + cfg.alpha_max * dt))
+        return max(v, 0.0), w
+
+    def step(self, v_cmd: float, omega_cmd: float, dt: float) -> None:
+        """Apply (v_cmd, omega_cmd) for dt seconds (exact unicycle integration)."""
+        if not (np.isfinite(v_cmd) and np.isfinite(omega_cmd)):
+            raise CrowdFMError(f"action must be finite, got v={v_cmd!r}, omega={omega_cmd!r}")
+        v, w = self.clip_command(v_cmd, omega_cmd, dt)
+        self.accel = (v - self.v) / dt
+        x, y, th = self.pose
+        if abs(w) < 1e-9:
+            x += v * np.cos(th) * dt
+            y += v * np.sin(th) * dt
+        else:
+            x += v / w * (np.sin(th + w * dt) - np.sin(th))
+            y -= v / w * (np.cos(th + w * dt) - np.cos(th))
+        th = (th + w * dt + np.pi) % (2 * np.pi) - np.pi
+        self.pose = np.array([x, y, th])
+        self.v, self.omega = v, w
