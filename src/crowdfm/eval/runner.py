@@ -1,0 +1,370 @@
+"""`crowdfm run`: closed-loop episodes of one planner in one world, in parallel and resumable.
+
+One control step (0.1 s) is one planning cycle: observation -> planner.plan -> controller -> world.step.
+Episode i runs with seed S + i, so every planner meets the same crowd. The output folder:
+
+    DIR/run.json                     the run's configuration; resuming with a different one is refused
+    DIR/traces/episode_XXXX.npz      per episode, every substep (crowdfm.eval.trace)
+    DIR/episodes/episode_XXXX.json   per episode, its results; written after the trace, both atomically
+    DIR/results.json                 all finished episodes and the summary, rebuilt after each episode
+    DIR/renders/episode_XXXX.gif     with --render, and DIR/paths.png (all episodes' robot paths)
+
+An episode whose trace and results file exist is not run again, so a killed run loses at most the episodes
+in progress.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import json
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from crowdfm.errors import ConfigError
+from crowdfm.eval.metrics import episode_metrics, summarize
+from crowdfm.eval.trace import Trace
+from crowdfm.planning.base import Plan, Planner, make_planner
+from crowdfm.planning.controller import Controller, ControllerConfig
+from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
+
+MAX_CANDIDATES = 16
+"""candidate trajectories kept per planning cycle in the trace (evenly spaced over the planner's order)"""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """Everything a worker process needs to build its own world and planner (picklable)."""
+
+    planner: str
+    """registered planner name"""
+    planner_config: dict
+    """keyword overrides for make_planner"""
+    scenario: str
+    """world name or scenario XML path"""
+    scenario_dir: str | None
+    """folder searched for named worlds (None: the default search path)"""
+    agents: int | None
+    """number of pedestrians (None: the scenario's own)"""
+    start: tuple[float, float] | None
+    """robot start override, world frame"""
+    goal: tuple[float, float] | None
+    """robot goal override, world frame"""
+    time_limit: float | None
+    """episode time limit, s (None: WorldConfig's default)"""
+    seed: int
+    """seed of episode 0; episode i uses seed + i"""
+
+    def build_world(self):
+        from crowdfm.sim.scenario import load_scenario
+        from crowdfm.sim.world import World, WorldConfig
+
+        scenario = load_scenario(self.scenario, scenario_dir=self.scenario_dir, agents=self.agents,
+                                 start=self.start, goal=self.goal)
+        config = WorldConfig() if self.time_limit is None else WorldConfig(time_limit=self.time_limit)
+        return World(scenario, config)
+
+    def build_planner(self) -> Planner:
+        return build_planner(self.planner, self.planner_config)
+
+
+def build_planner(name: str, overrides: dict) -> Planner:
+    """make_planner(name, ...) with `overrides`: a key the planner's constructor takes goes to it as is
+    (config="fast"); any other key is a field of the planner's `config` dataclass, dotted for nested ones
+    (steer.turn_time=0.3), replaced before the planner is built again."""
+    planner = make_planner(name)
+    takes = inspect.signature(type(planner)).parameters
+    direct = {k: v for k, v in overrides.items() if k in takes}
+    fields_ = {k: v for k, v in overrides.items() if k not in takes}
+    if direct:
+        planner = make_planner(name, **direct)
+    if not fields_:
+        return planner
+    return make_planner(name, **{**direct, "config": _replace_fields(getattr(planner, "config", None), fields_)})
+
+
+def _replace_fields(config, overrides: dict, prefix: str = ""):
+    """A copy of the dataclass `config` with overrides {"field": v, "nested.field": v} applied; `prefix` is the
+    dotted path to `config` for error messages."""
+    if not dataclasses.is_dataclass(config):
+        raise ConfigError(f"planner_config {sorted(overrides)} needs a planner config dataclass, got {config!r}")
+    names = [f.name for f in dataclasses.fields(config)]
+    changes, nested = {}, {}
+    for key, value in overrides.items():
+        head, _, rest = key.partition(".")
+        if head not in names:
+            raise ConfigError(f"planner_config key {prefix + key!r}: {type(config).__name__} has no field {head!r} "
+                              f"(fields: {', '.join(names)})")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            changes[head] = value
+    for head, sub in nested.items():
+        changes[head] = _replace_fields(getattr(config, head), sub, f"{prefix}{head}.")
+    return dataclasses.replace(config, **changes)
+
+
+def parse_overrides(items: tuple[str, ...]) -> dict:
+    """KEY=VALUE strings -> {KEY: value}; values are Python literals (64, 0.5, True, 'x') or else plain strings."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not all(part.isidentifier() for part in key.split(".")):
+            raise ConfigError(f"planner_config entries must be KEY=VALUE, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
+
+
+# one episode ------------------------------------------------------------------------------------------
+@lru_cache(maxsize=8)
+def _basis(order: int, num_samples: int) -> BernsteinBasis:
+    return BernsteinBasis(order=order, horizon=DEFAULT_BASIS.horizon, num_samples=num_samples)
+
+
+def _to_world(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Ego-frame points (..., 2) -> world frame, for the robot pose (3,)."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return points @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
+class PlanLog:
+    """Per control step: time, chosen waypoints and up to MAX_CANDIDATES candidates (world frame), safe, ms."""
+
+    def __init__(self):
+        self.rows: list[tuple[float, np.ndarray, np.ndarray, bool, float]] = []
+
+    def add(self, t: float, pose: np.ndarray, plan: Plan, ms: float) -> None:
+        waypoints = np.asarray(plan.waypoints, np.float64)  # (N, 2) ego
+        cands = np.zeros((0, len(waypoints), 2))
+        if plan.candidates is not None and len(plan.candidates):
+            coeffs = np.asarray(plan.candidates, np.float64)  # (K, 2, n+1)
+            if len(coeffs) > MAX_CANDIDATES:
+                coeffs = coeffs[np.linspace(0, len(coeffs) - 1, MAX_CANDIDATES).round().astype(int)]
+            cands = _basis(coeffs.shape[-1] - 1, len(waypoints)).positions(coeffs)  # (K', N, 2)
+        self.rows.append((t, _to_world(pose, waypoints), _to_world(pose, cands), bool(plan.safe), ms))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The plan_* fields of a Trace; candidates padded to the most any cycle had, with a mask."""
+        n = len(self.rows[0][1]) if self.rows else 0
+        k = max((len(r[2]) for r in self.rows), default=0)
+        cands = np.zeros((len(self.rows), k, n, 2))  # (C, K, N, 2)
+        mask = np.zeros((len(self.rows), k), bool)  # (C, K)
+        for i, row in enumerate(self.rows):
+            cands[i, : len(row[2])] = row[2]
+            mask[i, : len(row[2])] = True
+        return {
+            "plan_t": np.array([r[0] for r in self.rows]),
+            "plan_waypoints": np.array([r[1] for r in self.rows]).reshape(len(self.rows), n, 2),
+            "plan_candidates": cands,
+            "plan_candidates_mask": mask,
+            "plan_safe": np.array([r[3] for r in self.rows], bool),
+            "plan_ms": np.array([r[4] for r in self.rows]),
+        }
+
+
+def simulate_episode(world, planner: Planner, seed: int) -> Trace:
+    """Run one closed-loop episode from world.reset(seed) to its outcome; the trace of it."""
+    robot = world.config.robot
+    controller = Controller(ControllerConfig(v_max=robot.v_max, omega_max=robot.omega_max))
+    obs = world.reset(seed)
+    planner.reset()
+    global_path = np.array(world.global_path, np.float64)  # (L, 2) at t = 0; the world may re-plan later
+    log = PlanLog()
+    outcome = None
+    while outcome is None:
+        pose, t = world.robot.pose.copy(), world.time
+        t0 = time.perf_counter()
+        plan = planner.plan(obs)
+        log.add(t, pose, plan, (time.perf_counter() - t0) * 1e3)
+        obs, outcome = world.step(*controller.command(plan))
+    return Trace.from_frames(
+        world.frames,
+        walls=world.scenario.walls,
+        goal=world.scenario.goal,
+        robot_radius=robot.radius,
+        ped_collision_distance=world.config.ped_collision_distance,
+        goal_radius=world.config.goal_radius,
+        time_limit=world.config.time_limit,
+        outcome=outcome,
+        shortest_path_length=float(np.sum(np.linalg.norm(np.diff(global_path, axis=0), axis=1))),
+        global_path=global_path,
+        **log.arrays(),
+    )
+
+
+# files -------------------------------------------------------------------------------------------------
+def _name(index: int) -> str:
+    return f"episode_{index:04d}"
+
+
+def _write_json(path: Path, obj) -> None:
+    """Write JSON atomically: a temporary file in the same folder, then os.replace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # one writer per file and process
+    try:
+        tmp.write_text(json.dumps(obj, indent=1))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _is_done(out: Path, index: int) -> bool:
+    return (out / "traces" / f"{_name(index)}.npz").exists() and (out / "episodes" / f"{_name(index)}.json").exists()
+
+
+def run_episode(spec: RunSpec, out: str, index: int, render: bool) -> None:
+    """The worker job: run episode `index` unless it is done (writing trace, then results), render if asked."""
+    out = Path(out)
+    trace_path = out / "traces" / f"{_name(index)}.npz"
+    if _is_done(out, index):
+        trace = Trace.load(trace_path)
+    else:
+        trace = simulate_episode(spec.build_world(), spec.build_planner(), spec.seed + index)
+        trace.save(trace_path)
+        _write_json(out / "episodes" / f"{_name(index)}.json",
+                    {"episode": index, "seed": spec.seed + index, **episode_metrics(trace)})
+    if render:
+        from crowdfm.viz.episode import render_episode
+
+        render_episode(trace, out / "renders" / f"{_name(index)}.gif")
+
+
+def _worker_context():
+    """forkserver where the platform has it (the server imports crowdfm once, workers fork from it), else spawn."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["crowdfm.eval.runner", "crowdfm.sim.world"])
+    return context
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def write_results(out: Path, header: dict, episodes: int) -> dict:
+    """Rebuild DIR/results.json from the finished episodes among 0 .. episodes-1."""
+    rows = [json.loads((out / "episodes" / f"{_name(i)}.json").read_text()) for i in range(episodes)
+            if _is_done(out, i)]
+    results = {**header, "episodes": rows, "summary": summarize(rows)}
+    _write_json(out / "results.json", results)
+    return results
+
+
+def _check_resume(out: Path, spec: RunSpec) -> None:
+    config = json.loads(json.dumps(dataclasses.asdict(spec)))
+    path = out / "run.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        for key, value in config.items():
+            if old.get(key) != value:
+                raise ConfigError(f"{path} was written for {key}={old.get(key)!r}, this run has {key}={value!r}; "
+                                  "use another --out to start a new run")
+    else:
+        _write_json(path, config)
+
+
+def _summary_line(results: dict) -> str:
+    s = results["summary"]
+
+    def fmt(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    head = f"{'planner':<14}{'scenario':<18}{'agents':>7}{'episodes':>9}{'success':>9}{'ci95':>15}" \
+           f"{'collision':>10}{'timeout':>8}{'path_m':>8}{'time_s':>8}{'speed':>7}"
+    ci = f"[{s['success_ci95'][0]:.2f}, {s['success_ci95'][1]:.2f}]"
+    row = f"{results['planner']:<14}{results['scenario']:<18}{results['agents']!s:>7}{s['episodes']:>9}" \
+          f"{fmt(s['success_rate'], '.2f'):>9}{ci:>15}{fmt(s['collision_rate'], '.2f'):>10}" \
+          f"{fmt(s['timeout_rate'], '.2f'):>8}{fmt(s['path_length'], '.1f'):>8}{fmt(s['time'], '.1f'):>8}" \
+          f"{fmt(s['mean_speed'], '.2f'):>7}"
+    return f"{head}\n{row}"
+
+
+# the command -------------------------------------------------------------------------------------------
+def run(
+    *,
+    planner: str,
+    scenario: str,
+    out: str,
+    episodes: int = 10,
+    seed: int = 0,
+    agents: int | None = None,
+    start: tuple[float, float] | None = None,
+    goal: tuple[float, float] | None = None,
+    scenario_dir: str | None = None,
+    time_limit: float | None = None,
+    planner_config: tuple[str, ...] = (),
+    workers: int = 1,
+    render: bool = False,
+) -> int:
+    """Run closed-loop episodes of one planner in one world and write results.json, traces and renders.
+
+    Args:
+        planner: registered planner name (see `crowdfm planners`).
+        scenario: world name (see `crowdfm worlds`) or path to a PEDSIM scenario XML.
+        out: output folder; an existing run there is resumed (finished episodes are skipped).
+        episodes: number of episodes; episode i is seeded seed + i.
+        seed: seed of the first episode.
+        agents: number of pedestrians (default: the scenario's own).
+        start: robot start X Y in the world frame (default: the scenario's).
+        goal: robot goal X Y in the world frame (default: the scenario's).
+        scenario_dir: folder searched for named worlds (default: the package's and the shared scenarios).
+        time_limit: episode time limit in seconds (default: the world's, 150 s).
+        planner_config: planner overrides KEY=VALUE: a constructor keyword (config=fast) or a field of the
+            planner's config, dotted for nested ones (steer.turn_time=0.3); values are Python literals or strings.
+        workers: parallel worker processes (each builds its own planner and world).
+        render: also write a GIF per episode and a PNG of all the run's paths.
+    """
+    for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1)):
+        if value < low:
+            raise ConfigError(f"{name} must be >= {low}, got {value}")
+    spec = RunSpec(planner=planner, planner_config=parse_overrides(planner_config), scenario=scenario,
+                   scenario_dir=scenario_dir, agents=agents, start=start, goal=goal, time_limit=time_limit, seed=seed)
+    world = spec.build_world()  # fails early, in this process, on an unknown world or a bad start/goal
+    world.reset(seed)
+    spec.build_planner()
+    out_dir = Path(out)
+    _check_resume(out_dir, spec)
+    header = {"planner": planner, "scenario": world.scenario.name, "agents": len(world.crowd.positions), "seed": seed}
+
+    todo = [i for i in range(episodes)
+            if not _is_done(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
+    with tqdm(total=episodes, initial=episodes - len(todo), desc=f"{planner} {header['scenario']}", unit="ep") as bar:
+        if workers == 1 or len(todo) <= 1:
+            for i in todo:
+                run_episode(spec, str(out_dir), i, render)
+                write_results(out_dir, header, episodes)
+                bar.update()
+        else:
+            context = _worker_context()
+            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=context, initializer=_init_worker) as pool:
+                futures = [pool.submit(run_episode, spec, str(out_dir), i, render) for i in todo]
+                try:
+                    for future in as_completed(futures):
+                        future.result()
+                        write_results(out_dir, header, episodes)
+                        bar.update()
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+    results = write_results(out_dir, header, episodes)
+    if render:
+        from crowdfm.viz.run_plot import plot_run
+
+        plot_run([Trace.load(out_dir / "traces" / f"{_name(i)}.npz") for i in range(episodes)], out_dir / "paths.png")
+    print(_summary_line(results))
+    return 0

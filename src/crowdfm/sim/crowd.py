@@ -1,0 +1,478 @@
+"""The pedestrians: PEDSIM's social-force model, vectorised (ARCHITECTURE.md "Simulator", data/README.md).
+
+Per agent i the acceleration is the sum of
+- desired force (v0_i e_i - v_i) / tau toward the current route target (waypoint, or a place in a queue);
+- social force (Moussaid-Helbing 2009, as libpedsim computes it) from every neighbour within 10 m, and from the
+  robot, whose position difference is divided by 2 (the DRL-VO fork: pedestrians react to the robot);
+- obstacle force exp(-(d - r) / sigma) away from the nearest wall segment only;
+- along-wall force: an agent stuck facing a wall is pushed along it (pedsim_simulator's AlongWallForce);
+- group forces (gaze, coherence, repulsion; Moussaid et al. 2010 in pedsim_simulator's default, smoothed
+  form) among members of a group, groups drawn from each cluster with sizes ~ Poisson(1.1) conditioned on >= 1;
+- a small Gaussian random force;
+- a body contact force (Helbing, Farkas & Vicsek 2000: contact_weight x overlap, along the centre line)
+  between agents closer than two body radii. PEDSIM has none; its bounded social force lets dense crowds
+  interpenetrate (centres 0.15 m apart in the paper worlds); set contact_weight=0 for pure PEDSIM.
+Integration is semi-implicit Euler (velocity first, then position with the new velocity); speed is capped at
+1.3 x the agent's desired speed. A guard that PEDSIM lacks keeps walls solid at any crowd density: a step that
+would carry an agent across a wall is cancelled, and the velocity into the wall removed.
+
+Route logic follows pedsim_simulator: an agent walks to its waypoint and moves on once inside the waypoint's
+radius, cycling through its cluster's route. A queue entry sends it to the end of the line; once there it waits
+in line (slot k stands k x spacing behind the head, against the queue direction); the agent at the head is
+served for a Gamma(2, 0.5) s time (PEDSIM's Erlang draw) and then released to its next route entry.
+Elders (type 3) stand still, as in pedsim_simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from crowdfm.errors import ConfigError, CrowdFMError
+from crowdfm.sim.scenario import Scenario, nearest_walls
+
+ELDER_TYPE = 3
+_WALKING, _TO_QUEUE, _IN_QUEUE, _IDLE = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class CrowdConfig:
+    tau: float = 0.5
+    """desired-speed relaxation time, s"""
+    speed_mean: float = 1.34
+    """mean of the per-agent desired speed, m/s"""
+    speed_std: float = 0.26
+    """standard deviation of the desired speed, m/s"""
+    speed_min: float = 0.4
+    """desired speeds are clipped to at least this, m/s"""
+    speed_max: float = 2.0
+    """desired speeds are clipped to at most this, m/s"""
+    max_speed_factor: float = 1.3
+    """speed cap as a multiple of the agent's desired speed"""
+    radius: float = 0.35
+    """PEDSIM's agentRadius: the obstacle force acts on the distance to the wall minus this, m"""
+    body_radius: float = 0.2
+    """a pedestrian's body as the robot's sensors see it (the `radii` array), m"""
+    contact_weight: float = 200.0
+    """body contact force per metre of overlap of two bodies, m/s^2/m (not in PEDSIM; 0 turns it off)"""
+    social_weight: float = 5.1
+    """social force factor"""
+    social_lambda: float = 2.0
+    """relative importance of velocity vs position difference (lambda)"""
+    social_gamma: float = 0.35
+    """interaction range scale (gamma): B = gamma * |D|"""
+    social_n: float = 2.0
+    """angular interaction of the sideways term (n)"""
+    social_n_prime: float = 3.0
+    """angular interaction of the deceleration term (n')"""
+    neighbour_range: float = 10.0
+    """agents (and the robot) farther than this exert no social force, m"""
+    robot_distance_scale: float = 2.0
+    """the robot's position difference is divided by this in the social force (DRL-VO fork)"""
+    obstacle_weight: float = 10.0
+    """obstacle force factor"""
+    obstacle_sigma: float = 0.2
+    """obstacle force decay length, m"""
+    along_wall_weight: float = 2.0
+    """along-wall force factor"""
+    along_wall_speed: float = 0.2
+    """the along-wall force acts on agents slower than this, m/s"""
+    along_wall_distance: float = 0.6
+    """... closer to the nearest wall than this, m"""
+    along_wall_angle: float = 20.0
+    """... whose desired direction points within this angle of the wall, degrees"""
+    group_size_lambda: float = 1.1
+    """group sizes are Poisson(lambda) conditioned on >= 1, drawn within each cluster"""
+    group_gaze_weight: float = 3.0
+    """group gaze force factor"""
+    group_coherence_weight: float = 2.0
+    """group coherence force factor"""
+    group_repulsion_weight: float = 1.0
+    """group repulsion force factor"""
+    group_overlap_distance: float = 0.5
+    """group members closer than this repel each other, m"""
+    random_weight: float = 0.1
+    """standard deviation of the random force per axis, m/s^2"""
+    queue_spacing: float = 0.8
+    """distance between consecutive agents in a queue, m"""
+    queue_join_radius: float = 1.0
+    """an agent closer than this to the end of a line joins it, m"""
+    queue_head_radius: float = 0.5
+    """service starts once the agent at the head is this close to the queue position, m"""
+    service_shape: float = 2.0
+    """Gamma shape of the service time (PEDSIM: Erlang alpha 2)"""
+    service_scale: float = 0.5
+    """Gamma scale of the service time, s"""
+    spawn_spacing: float = 0.6
+    """minimum centre distance between spawned agents, m; a crowded spawn box grows until they fit"""
+
+    def __post_init__(self):
+        non_negative = {"speed_std", "random_weight", "social_weight", "obstacle_weight", "along_wall_weight",
+                        "group_gaze_weight", "group_coherence_weight", "group_repulsion_weight",
+                        "group_size_lambda", "along_wall_speed", "along_wall_distance", "along_wall_angle",
+                        "group_overlap_distance", "speed_min", "contact_weight"}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            ok = np.isfinite(v) and (v >= 0 if f.name in non_negative else v > 0)
+            if not ok:
+                need = "non-negative" if f.name in non_negative else "positive"
+                raise ConfigError(f"CrowdConfig.{f.name} must be a {need} finite number, got {v!r}")
+        if self.speed_min > self.speed_max:
+            raise ConfigError(f"CrowdConfig.speed_min={self.speed_min} exceeds speed_max={self.speed_max}")
+        if self.max_speed_factor < 1:
+            raise ConfigError(f"CrowdConfig.max_speed_factor must be >= 1, got {self.max_speed_factor}")
+
+
+# ------------------------------------------------------------------------------------------------- forces
+def social_force_pairs(diff: np.ndarray, vel_diff: np.ndarray, config: CrowdConfig) -> np.ndarray:
+    """Moussaid-Helbing social force on agent i from j, unweighted, for K pairs at once.
+
+    diff: (K, 2) p_j - p_i (already scaled for the robot); vel_diff: (K, 2) v_i - v_j. Returns (K, 2).
+    Written per component: this is the hot loop of the simulator.
+    """
+    dx, dy = diff[:, 0], diff[:, 1]
+    dist = np.sqrt(dx * dx + dy * dy)  # (K,)
+    inv = 1.0 / np.maximum(dist, 1e-12)
+    ex, ey = dx * inv, dy * inv  # direction to the other
+    ix = config.social_lambda * vel_diff[:, 0] + ex  # interaction vector D
+    iy = config.social_lambda * vel_diff[:, 1] + ey
+    length = np.sqrt(ix * ix + iy * iy)
+    inv = 1.0 / np.maximum(length, 1e-12)
+    tx, ty = ix * inv, iy * inv  # interaction direction t
+    theta = np.arctan2(tx * ey - ty * ex, tx * ex + ty * ey)  # signed angle from t to e
+    b = np.maximum(config.social_gamma * length, 1e-12)  # B = gamma |D|
+    decay = -dist / b
+    bt = b * theta
+    velocity_amount = -np.exp(decay - (config.social_n_prime * bt) ** 2)
+    angle_amount = np.where(theta >= 0, -1.0, 1.0) * np.exp(decay - (config.social_n * bt) ** 2)
+    # force = velocity_amount * t + angle_amount * leftnormal(t), leftnormal(t) = (-ty, tx)
+    return np.stack([velocity_amount * tx - angle_amount * ty, velocity_amount * ty + angle_amount * tx], axis=1)
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n, 2) float sums of the rows of values (K, 2) grouped by index (K,)."""
+    return np.stack([np.bincount(index, values[:, k], minlength=n) for k in (0, 1)], axis=1).astype(np.float64)
+
+
+def neighbour_pairs(positions: np.ndarray, radius: float, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Directed pairs (i (K,), j (K,)) of distinct active agents (positions (P, 2), active (P,)) within
+    `radius`; each unordered pair appears in both directions."""
+    idx = np.flatnonzero(active)
+    if len(idx) < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    pairs = cKDTree(positions[idx]).query_pairs(radius, output_type="ndarray")  # (K/2, 2)
+    return idx[np.concatenate([pairs[:, 0], pairs[:, 1]])], idx[np.concatenate([pairs[:, 1], pairs[:, 0]])]
+
+
+def social_forces(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    config: CrowdConfig,
+    active: np.ndarray | None = None,
+    robot_position=None,
+    robot_velocity=None,
+    pairs: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """Weighted social force (P, 2) on every agent from every active neighbour within range (and the robot).
+
+    positions, velocities: (P, 2); active: (P,) bool, inactive agents neither feel nor exert a force;
+    pairs: the `neighbour_pairs` of these positions, if already known.
+    """
+    n = len(positions)
+    active = np.ones(n, dtype=bool) if active is None else active
+    i, j = neighbour_pairs(positions, config.neighbour_range, active) if pairs is None else pairs
+    f = social_force_pairs(positions[j] - positions[i], velocities[i] - velocities[j], config)  # (K, 2)
+    force = _sum_by(i, f, n)  # (P, 2)
+    if robot_position is not None:
+        rp = np.asarray(robot_position, dtype=np.float64)
+        rv = np.zeros(2) if robot_velocity is None else np.asarray(robot_velocity, dtype=np.float64)
+        diff = rp[None] - positions  # (P, 2)
+        k = np.flatnonzero(active & (np.linalg.norm(diff, axis=1) <= config.neighbour_range))
+        force[k] += social_force_pairs(diff[k] / config.robot_distance_scale, velocities[k] - rv, config)
+    return config.social_weight * force
+
+
+def contact_forces(
+    positions: np.ndarray, radii: np.ndarray, pairs: tuple[np.ndarray, np.ndarray], weight: float
+) -> np.ndarray:
+    """Weighted body contact force (P, 2): weight x overlap away from each overlapping neighbour.
+
+    positions (P, 2), radii (P,); pairs: directed `neighbour_pairs`."""
+    i, j = pairs
+    diff = positions[i] - positions[j]  # (K, 2) away from the other
+    dist = np.linalg.norm(diff, axis=1)
+    overlap = radii[i] + radii[j] - dist
+    touch = overlap > 0
+    push = weight * overlap[touch, None] * diff[touch] / np.maximum(dist[touch], 1e-12)[:, None]
+    return _sum_by(i[touch], push, len(positions))
+
+
+def obstacle_forces(positions: np.ndarray, nearest: tuple, config: CrowdConfig) -> np.ndarray:
+    """Weighted force (P, 2) pushing each agent away from its nearest wall segment (libpedsim).
+
+    nearest: `nearest_walls(positions, walls)` (index, closest point, distance)."""
+    _, closest, dist = nearest
+    away = (positions - closest) / np.maximum(dist, 1e-12)[:, None]
+    amount = np.exp(-(dist - config.radius) / config.obstacle_sigma)
+    return config.obstacle_weight * amount[:, None] * away
+
+
+def segments_cross(p0: np.ndarray, p1: np.ndarray, walls: np.ndarray) -> np.ndarray:
+    """(P,) whether the motion p0 -> p1 (P, 2) properly crosses any wall segment (W, 4)."""
+
+    def orient(a, b, c):
+        ab, ac = b - a, c - a
+        return np.sign(ab[..., 0] * ac[..., 1] - ab[..., 1] * ac[..., 0])
+
+    q0, q1 = walls[None, :, :2], walls[None, :, 2:]  # (1, W, 2)
+    a0, a1 = p0[:, None], p1[:, None]  # (P, 1, 2)
+    cross = (orient(a0, a1, q0) * orient(a0, a1, q1) < 0) & (orient(q0, q1, a0) * orient(q0, q1, a1) <= 0)
+    return cross.any(axis=1)
+
+
+# -------------------------------------------------------------------------------------------------- crowd
+class Crowd:
+    """The pedestrians of a scenario. Arrays (P = pedestrians): `positions (P, 2)`, `velocities (P, 2)`,
+    `radii (P,)`, `desired_speeds (P,)`, `valid (P,)` (False for an agent that found no free spawn place: it
+    stays out of the simulation), `types (P,)`, `groups (P,)` group id, `completed (P,)` route entries
+    reached, `time` in s."""
+
+    def __init__(
+        self, scenario: Scenario, rng: np.random.Generator | int | None = None, config: CrowdConfig = CrowdConfig()
+    ):
+        self.scenario = scenario
+        self.config = config
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self.walls = np.asarray(scenario.walls, dtype=np.float64).reshape(-1, 4)  # (W, 4)
+        self.time = 0.0
+        self._build_routes()
+        count = len(self.cluster)
+        self.types = np.array([scenario.agents[c].type for c in self.cluster], dtype=np.int64)  # (P,)
+        speeds = self.rng.normal(config.speed_mean, config.speed_std, count)
+        self.desired_speeds = np.clip(speeds, config.speed_min, config.speed_max)  # (P,)
+        self.desired_speeds[self.types == ELDER_TYPE] = 0.0
+        self.radii = np.full(count, config.body_radius)  # (P,)
+        self.positions, self.valid = self._spawn()  # (P, 2), (P,)
+        self.velocities = np.zeros((count, 2))  # (P, 2)
+        self.groups = self._make_groups()  # (P,)
+        self.leg = np.zeros(count, dtype=np.int64)  # (P,) index into the agent's route
+        self.completed = np.zeros(count, dtype=np.int64)  # (P,) route entries reached so far
+        self.status = np.full(count, _IDLE)
+        self.queue_lines: list[list[int]] = [[] for _ in self.queue_pos]
+        self.service_end = np.full(len(self.queue_pos), np.inf)  # (Q,)
+        self._enter_leg(np.arange(count))
+
+    # ---------------------------------------------------------------------------------------- set-up
+    def _build_routes(self) -> None:
+        sc = self.scenario
+        wp_ids, q_ids = list(sc.waypoints), list(sc.queues)
+        self.waypoint_pos = np.array([[w.x, w.y] for w in sc.waypoints.values()]).reshape(-1, 2)  # (N_wp, 2)
+        self.waypoint_r = np.array([w.r for w in sc.waypoints.values()])  # (N_wp,)
+        self.queue_pos = np.array([[q.x, q.y] for q in sc.queues.values()]).reshape(-1, 2)  # (Q, 2)
+        ang = np.deg2rad([q.direction for q in sc.queues.values()])
+        self.queue_back = -np.stack([np.cos(ang), np.sin(ang)], axis=-1).reshape(-1, 2)  # (Q, 2) line grows here
+        self.cluster = np.repeat(np.arange(len(sc.agents)), [c.n for c in sc.agents])  # (P,)
+        longest = max([len(c.route) for c in sc.agents], default=0)
+        self.route_kind = np.full((len(sc.agents), max(longest, 1)), -1)  # (C, R) 0 waypoint, 1 queue
+        self.route_target = np.zeros((len(sc.agents), max(longest, 1)), dtype=np.int64)  # (C, R)
+        self.route_len = np.array([len(c.route) for c in sc.agents], dtype=np.int64)  # (C,)
+        for ci, c in enumerate(sc.agents):
+            for k, (kind, ref) in enumerate(c.route):
+                self.route_kind[ci, k] = 0 if kind == "waypoint" else 1
+                self.route_target[ci, k] = wp_ids.index(ref) if kind == "waypoint" else q_ids.index(ref)
+
+    def _spawn(self) -> tuple[np.ndarray, np.ndarray]:
+        """Uniform positions in each cluster's box, clear of walls and of each other, and in sight of the box
+        centre (so never behind a wall or inside a pillar). A crowded box grows until the agents fit."""
+        cfg = self.config
+        positions = np.zeros((len(self.cluster), 2))
+        valid = np.zeros(len(self.cluster), dtype=bool)
+        for p, ci in enumerate(self.cluster):
+            c = self.scenario.agents[ci]
+            centre, half = np.array([c.x, c.y]), np.array([c.dx, c.dy]) / 2
+            for attempt in range(400):
+                cand = centre + self.rng.uniform(-1, 1, 2) * (half + cfg.spawn_spacing * (attempt // 40))
+                if valid.any() and np.min(np.linalg.norm(positions[valid] - cand, axis=1)) < cfg.spawn_spacing:
+                    continue
+                if len(self.walls) and (
+                    nearest_walls(cand[None], self.walls)[2][0] <= cfg.radius
+                    or segments_cross(centre[None], cand[None], self.walls)[0]
+                ):
+                    continue
+                positions[p], valid[p] = cand, True
+                break
+        return positions, valid
+
+    def _make_groups(self) -> np.ndarray:
+        """Group id per agent: within each cluster, sizes ~ Poisson(lambda) | >= 1; a leader and its nearest
+        unassigned cluster mates form a group (pedsim_simulator's AgentGroup::divideAgents)."""
+        groups = np.arange(len(self.cluster))
+        next_id = 0
+        for ci in range(len(self.scenario.agents)):
+            free = [int(p) for p in np.flatnonzero((self.cluster == ci) & self.valid)]
+            while free:
+                size = 0
+                while size == 0:
+                    size = int(self.rng.poisson(self.config.group_size_lambda))
+                leader, rest = free[0], free[1:]
+                dist = np.linalg.norm(self.positions[rest] - self.positions[leader], axis=1)
+                members = [leader] + [rest[k] for k in np.argsort(dist, kind="stable")[: size - 1]]
+                groups[members] = next_id
+                next_id += 1
+                free = [p for p in free if p not in members]
+        return groups
+
+    # -------------------------------------------------------------------------------------- routing
+    def _enter_leg(self, agents: np.ndarray) -> None:
+        """Set the status of `agents` (indices) from their current route entry."""
+        rl = self.route_len[self.cluster[agents]]
+        kind = self.route_kind[self.cluster[agents], np.minimum(self.leg[agents], self.route_kind.shape[1] - 1)]
+        status = np.where(rl == 0, _IDLE, np.where(kind == 0, _WALKING, _TO_QUEUE))
+        self.status[agents] = np.where(self.valid[agents], status, _IDLE)
+
+    def _advance(self, agents: np.ndarray) -> None:
+        self.completed[agents] += 1
+        self.leg[agents] = (self.leg[agents] + 1) % np.maximum(self.route_len[self.cluster[agents]], 1)
+        self._enter_leg(agents)
+
+    def _target_index(self) -> np.ndarray:
+        """(P,) index of the current waypoint or queue of every agent."""
+        return self.route_target[self.cluster, np.minimum(self.leg, self.route_target.shape[1] - 1)]
+
+    def _update_routes(self) -> np.ndarray:
+        """Move agents on along their routes; return each agent's target point (P, 2) (NaN: none)."""
+        cfg = self.config
+        target_idx = self._target_index()
+        walking = np.flatnonzero(self.status == _WALKING)
+        reached = np.linalg.norm(self.positions[walking] - self.waypoint_pos[target_idx[walking]], axis=1)
+        self._advance(walking[reached < self.waypoint_r[target_idx[walking]]])
+        for q, line in enumerate(self.queue_lines):
+            if line and np.isinf(self.service_end[q]):
+                if np.linalg.norm(self.positions[line[0]] - self.queue_pos[q]) < cfg.queue_head_radius:
+                    self.service_end[q] = self.time + self.rng.gamma(cfg.service_shape, cfg.service_scale)
+            if line and self.time >= self.service_end[q]:
+                self.service_end[q] = np.inf
+                self._advance(np.array([line.pop(0)]))
+        target_idx = self._target_index()
+        targets = np.full((len(self.cluster), 2), np.nan)
+        walking = self.status == _WALKING
+        targets[walking] = self.waypoint_pos[target_idx[walking]]
+        for p in np.flatnonzero(self.status == _TO_QUEUE):
+            q = target_idx[p]
+            end = self.queue_pos[q] + len(self.queue_lines[q]) * cfg.queue_spacing * self.queue_back[q]
+            if np.linalg.norm(self.positions[p] - end) < cfg.queue_join_radius:
+                self.queue_lines[q].append(int(p))
+                self.status[p] = _IN_QUEUE
+            targets[p] = end
+        for q, line in enumerate(self.queue_lines):
+            for slot, p in enumerate(line):
+                targets[p] = self.queue_pos[q] + slot * cfg.queue_spacing * self.queue_back[q]
+        return targets
+
+    # ----------------------------------------------------------------------------------------- forces
+    def _group_forces(self, direction: np.ndarray, pairs_i: np.ndarray, pairs_j: np.ndarray) -> np.ndarray:
+        """Gaze + coherence + repulsion (P, 2); direction (P, 2) unit desired directions (0 when none);
+        pairs: directed neighbour pairs within at least the group overlap distance."""
+        cfg = self.config
+        n = len(self.positions)
+        act = self.valid.astype(float)
+        size = np.bincount(self.groups, act, minlength=n).astype(np.float64)  # (G,) group ids are < P
+        com = _sum_by(self.groups, act[:, None] * self.positions, n) / np.maximum(size, 1)[:, None]  # (G, 2)
+        m = size[self.groups]  # (P,) own group size
+        grouped = self.valid & (m > 1)
+        force = np.zeros((n, 2))
+        # gaze: with the others' centre behind (outside the 90 deg vision field), slow down by the projection
+        # of the way to it on the walking direction (pedsim_simulator's default, smoother than the paper's)
+        others = (m[:, None] * com[self.groups] - self.positions) / np.maximum(m - 1, 1)[:, None]
+        rel = others - self.positions
+        along = np.sum(direction * rel, 1)  # direction is unit or zero
+        gaze = grouped & (along < 0)
+        force[gaze] += cfg.group_gaze_weight * along[gaze, None] * direction[gaze]
+        # coherence: walk toward the group's centre, softly switched on beyond (size - 1) / 2 (pedsim's default)
+        rel = com[self.groups] - self.positions
+        dist = np.linalg.norm(rel, axis=1)
+        soft = cfg.group_coherence_weight * (np.tanh(dist - (m - 1) / 2) + 1) / 2
+        force[grouped] += soft[grouped, None] * rel[grouped]
+        # repulsion: members overlapping each other push apart
+        same = self.groups[pairs_i] == self.groups[pairs_j]
+        diff = self.positions[pairs_i[same]] - self.positions[pairs_j[same]]
+        close = np.linalg.norm(diff, axis=1) < cfg.group_overlap_distance
+        force += cfg.group_repulsion_weight * _sum_by(pairs_i[same][close], diff[close], n)
+        return force
+
+    def _along_wall(self, direction: np.ndarray, nearest: tuple) -> np.ndarray:
+        """Force (P, 2) along the nearest wall for agents stuck facing it; nearest: `nearest_walls`."""
+        cfg = self.config
+        force = np.zeros_like(self.positions)
+        k, closest, dist = nearest
+        to_wall = closest - self.positions
+        cos = np.sum(direction * to_wall, 1) / np.maximum(dist, 1e-12)  # direction is unit or zero
+        stuck = (
+            (np.linalg.norm(self.velocities, axis=1) <= cfg.along_wall_speed)
+            & (dist <= cfg.along_wall_distance)
+            & (cos >= np.cos(np.deg2rad(cfg.along_wall_angle)))
+        )
+        seg = self.walls[k, 2:] - self.walls[k, :2]
+        seg /= np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
+        sign = np.where(np.sum(direction * seg, 1) >= 0, 1.0, -1.0)
+        force[stuck] = cfg.along_wall_weight * sign[stuck, None] * seg[stuck]
+        return force
+
+    # ------------------------------------------------------------------------------------------- step
+    def step(self, dt: float, robot_position=None, robot_velocity=None) -> None:
+        """Advance the crowd by dt seconds; the robot (world frame position (2,), velocity (2,)) repels."""
+        if not (np.isfinite(dt) and dt > 0):
+            raise CrowdFMError(f"Crowd.step dt must be a positive finite number, got {dt!r}")
+        for name, value in (("robot_position", robot_position), ("robot_velocity", robot_velocity)):
+            if value is not None and not np.all(np.isfinite(np.asarray(value, dtype=float))):
+                raise CrowdFMError(f"Crowd.step {name} must be finite, got {value!r}")
+        cfg = self.config
+        targets = self._update_routes()
+        to_target = targets - self.positions
+        dist = np.linalg.norm(to_target, axis=1)
+        has = np.isfinite(dist) & (dist > 1e-9)
+        direction = np.zeros_like(self.positions)
+        direction[has] = to_target[has] / dist[has, None]
+        speed = self.desired_speeds.copy()
+        # in a queue, slow down into the slot instead of overshooting it
+        queued = self.status == _IN_QUEUE
+        speed[queued] = np.minimum(speed[queued], dist[queued] / cfg.tau)
+        desired = (speed[:, None] * direction - self.velocities) / cfg.tau
+
+        active = self.valid
+        pairs = neighbour_pairs(self.positions, cfg.neighbour_range, active)
+        close = neighbour_pairs(self.positions, max(2 * cfg.body_radius, cfg.group_overlap_distance), active)
+        accel = (
+            desired
+            + social_forces(self.positions, self.velocities, cfg, active, robot_position, robot_velocity, pairs)
+            + contact_forces(self.positions, self.radii, close, cfg.contact_weight)
+            + self._group_forces(direction, *close)
+            + self.rng.normal(0.0, cfg.random_weight, self.positions.shape)
+        )
+        if len(self.walls):
+            nearest = nearest_walls(self.positions, self.walls)
+            accel += obstacle_forces(self.positions, nearest, cfg) + self._along_wall(direction, nearest)
+        velocities = self.velocities + dt * accel
+        cap = cfg.max_speed_factor * self.desired_speeds
+        speed_now = np.linalg.norm(velocities, axis=1)
+        over = speed_now > cap
+        velocities[over] *= (cap[over] / np.maximum(speed_now[over], 1e-12))[:, None]
+        velocities[~active] = 0.0
+        new_positions = self.positions + dt * velocities
+        if len(self.walls):
+            # only a step longer than the distance to the nearest wall can cross one
+            near = np.flatnonzero(np.linalg.norm(new_positions - self.positions, axis=1) >= nearest[2])
+            blocked = near[segments_cross(self.positions[near], new_positions[near], self.walls)]
+            new_positions[blocked] = self.positions[blocked]
+            velocities[blocked] = self._slide(self.positions[blocked], velocities[blocked])
+        self.positions, self.velocities = new_positions, velocities
+        self.time += dt
+
+    def _slide(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
+        """Velocities (B, 2) with the component into the nearest wall removed."""
+        _, closest, dist = nearest_walls(positions, self.walls)
+        normal = (positions - closest) / np.maximum(dist, 1e-12)[:, None]  # away from the wall
+        into = np.minimum(np.sum(velocities * normal, 1), 0.0)
+        return velocities - into[:, None] * normal

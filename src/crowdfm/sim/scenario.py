@@ -1,0 +1,427 @@
+"""PEDSIM scenario files and named worlds (ARCHITECTURE.md "Simulator").
+
+A scenario is static: walls as segments, waypoints and queues, agent clusters with their routes, the robot's
+start and goal, and the map bounds. `crowd.py` turns the clusters into moving pedestrians.
+
+    scenario = load_scenario("cumberland_35")              # a named world on the scenario path
+    scenario = load_scenario("my_world.xml", agents=45)    # a file, cluster counts rescaled to 45 pedestrians
+
+The XML format (../shared/data/README.md): ``<obstacle x1 y1 x2 y2/>``, ``<waypoint id x y r/>``,
+``<queue id x y direction/>``, ``<agent x y n dx dy type>`` with ``<addwaypoint id/>`` / ``<addqueue id/>``
+children. Agent type 2 is the robot (not a pedestrian); its cluster is dropped. The file is read with expat
+(the parser under ``xml.etree``) so that every error can name its line.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.parsers import expat
+
+import numpy as np
+
+from crowdfm.errors import ScenarioError
+from crowdfm.paths import WORLDS_DIR, shared_subdir
+
+ROBOT_TYPE = 2
+AGENT_TYPES = {0: "adult", 1: "child", 2: "robot", 3: "elder"}
+DEFAULT_WAYPOINT_RADIUS = 1.0
+"""arrival radius of a waypoint that has no ``r`` (PEDSIM reads a missing r as 0, which no agent can reach)"""
+ROBOT_RADIUS = 0.3
+"""start and goal must keep this far from every wall (RobotConfig.radius)"""
+MAP_MARGIN = 1.0
+"""start and goal may lie this far outside the bounds of the walls and waypoints"""
+
+# Named worlds that are not file stems. Every file stem on the scenario path is a name as well.
+ALIASES: dict[str, str] = {
+    "lobby_5": "eng_hall_5",
+    "lobby_15": "eng_hall_15",
+    "lobby_25": "eng_hall_25",
+    "lobby_35": "eng_hall_35_new",
+    "lobby_45": "eng_hall_45",
+    "lobby_55": "eng_hall_55_new",
+}
+
+# Robot start -> goal of the paper's worlds (DRL-VO launch files), by file-stem prefix; used when a file has
+# no robot_start / robot_goal waypoints.
+DEFAULT_START_GOAL: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
+    "cumberland": ((3.0, 7.0), (27.0, 23.0)),
+    "eng_hall": ((1.0, 1.0), (26.0, 23.0)),
+    "freiburg": ((15.0, 5.0), (14.0, 24.0)),
+}
+
+# The Lobby files' robot_goal (26, 23) (also DRL-VO's launch-file goal) lies outside the building outline that
+# eng_hall_*.xml draw (the north wall runs at y = 21-22 there), so no path reaches it. We move it inside the
+# hall's north-east corner, keeping the route's direction: by file-stem prefix, (file goal, goal used).
+GOAL_CORRECTIONS: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
+    "eng_hall": ((26.0, 23.0), (24.0, 19.0)),
+}
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    id: str
+    """name that routes refer to"""
+    x: float
+    """centre x, m"""
+    y: float
+    """centre y, m"""
+    r: float
+    """arrival radius, m: an agent closer than this moves on to its next route entry"""
+
+
+@dataclass(frozen=True)
+class Queue:
+    id: str
+    """name that routes refer to"""
+    x: float
+    """head of the line (where the agent being served stands), m"""
+    y: float
+    """head of the line, m"""
+    direction: float
+    """the way the waiting agents face, degrees; the line grows behind them"""
+
+
+@dataclass
+class AgentCluster:
+    x: float
+    """centre of the spawn box, m"""
+    y: float
+    """centre of the spawn box, m"""
+    n: int
+    """number of pedestrians"""
+    dx: float
+    """spawn box width, m"""
+    dy: float
+    """spawn box height, m"""
+    type: int
+    """0 adult, 1 child, 3 elder (2, the robot, never appears here)"""
+    route: list[tuple[str, str]] = field(default_factory=list)
+    """route entries ("waypoint", id) or ("queue", id), cycled through in order"""
+
+
+@dataclass
+class Scenario:
+    name: str
+    """world name (file stem, alias or generated name)"""
+    walls: np.ndarray
+    """(W, 4) float64 wall segments [x1, y1, x2, y2]"""
+    waypoints: dict[str, Waypoint]
+    """waypoints by id"""
+    queues: dict[str, Queue]
+    """waiting queues by id"""
+    agents: list[AgentCluster]
+    """pedestrian clusters (the robot's cluster is not among them)"""
+    start: np.ndarray | None
+    """(2,) robot start, world frame"""
+    goal: np.ndarray | None
+    """(2,) robot goal, world frame"""
+    bounds: tuple[float, float, float, float]
+    """(xmin, ymin, xmax, ymax) of the walls and waypoints"""
+    source: str
+    """where it came from: a file path or a generator description"""
+
+    @property
+    def num_pedestrians(self) -> int:
+        return sum(c.n for c in self.agents)
+
+
+# ---------------------------------------------------------------------------------------------------- parsing
+_CHILDREN = {"scenario": {"obstacle", "waypoint", "queue", "agent"}, "agent": {"addwaypoint", "addqueue"}}
+
+
+@dataclass
+class _Element:
+    tag: str
+    attrs: dict[str, str]
+    line: int
+
+
+def _read_elements(path: Path) -> list[_Element]:
+    """All elements of the file in document order, nesting checked against `_CHILDREN`."""
+    out: list[_Element] = []
+    stack: list[_Element] = []
+    parser = expat.ParserCreate()
+
+    def start(tag, attrs):
+        el = _Element(tag, dict(attrs), parser.CurrentLineNumber)
+        parent = stack[-1].tag if stack else None
+        allowed = {"scenario"} if parent is None else _CHILDREN.get(parent, set())
+        if tag not in allowed:
+            where = f"inside <{parent}>" if parent else "as the root"
+            raise ScenarioError(
+                f"{path}:{el.line}: unknown element <{tag}> {where} (allowed: {', '.join(sorted(allowed)) or 'none'})"
+            )
+        out.append(el)
+        stack.append(el)
+
+    def end(tag):
+        stack.pop()
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise ScenarioError(f"cannot read scenario file {path}: {e.strerror}") from e
+    try:
+        parser.Parse(data, True)
+    except expat.ExpatError as e:
+        raise ScenarioError(f"{path}:{e.lineno}: malformed XML: {expat.ErrorString(e.code)} (column {e.offset})") from e
+    return out
+
+
+def _attr(path: Path, el: _Element, key: str, kind=float, default=None):
+    """Attribute `key` of `el` converted by `kind` (float: finite; int: integral), or `default` when absent."""
+    where = f"{path}:{el.line}: <{el.tag}{' id=' + repr(el.attrs['id']) if 'id' in el.attrs else ''}>"
+    if key not in el.attrs:
+        if default is not None:
+            return default
+        raise ScenarioError(f"{where} is missing attribute {key!r}")
+    raw = el.attrs[key]
+    if kind is str:
+        if not raw.strip():
+            raise ScenarioError(f"{where} attribute {key!r} is empty")
+        return raw
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ScenarioError(f"{where} attribute {key}={raw!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ScenarioError(f"{where} attribute {key}={raw!r} must be finite")
+    if kind is int:
+        if value != int(value):
+            raise ScenarioError(f"{where} attribute {key}={raw!r} must be an integer")
+        return int(value)
+    return value
+
+
+def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
+    """Read a PEDSIM scenario XML into a Scenario (start/goal from robot_start/robot_goal waypoints if any)."""
+    path = Path(path)
+    walls: list[list[float]] = []
+    waypoints: dict[str, Waypoint] = {}
+    queues: dict[str, Queue] = {}
+    clusters: list[AgentCluster] = []
+    route_refs: list[tuple[AgentCluster, _Element]] = []
+    for el in _read_elements(path):
+        a = lambda key, kind=float, default=None: _attr(path, el, key, kind, default)  # noqa: E731
+        if el.tag == "scenario":
+            continue
+        if el.tag == "obstacle":
+            walls.append([a("x1"), a("y1"), a("x2"), a("y2")])
+        elif el.tag in ("waypoint", "queue"):
+            wid = a("id", str)
+            if wid in waypoints or wid in queues:
+                raise ScenarioError(f"{path}:{el.line}: duplicate waypoint/queue id {wid!r}")
+            if el.tag == "waypoint":
+                r = a("r", default=DEFAULT_WAYPOINT_RADIUS)
+                if r < 0:
+                    raise ScenarioError(f"{path}:{el.line}: <waypoint id={wid!r}> radius r={r} must be >= 0")
+                waypoints[wid] = Waypoint(wid, a("x"), a("y"), r)
+            else:
+                queues[wid] = Queue(wid, a("x"), a("y"), a("direction", default=0.0))
+        elif el.tag == "agent":
+            n, agent_type, dx, dy = a("n", int), a("type", int), a("dx"), a("dy")
+            if n < 0 or dx < 0 or dy < 0:
+                raise ScenarioError(f"{path}:{el.line}: <agent> n={n}, dx={dx}, dy={dy} must be >= 0")
+            if agent_type not in AGENT_TYPES:
+                raise ScenarioError(
+                    f"{path}:{el.line}: <agent> type={agent_type} is unknown (known: {AGENT_TYPES})"
+                )
+            clusters.append(AgentCluster(a("x"), a("y"), n, dx, dy, agent_type))
+        else:  # addwaypoint / addqueue: nested in an <agent> (checked), so the last cluster read is theirs
+            a("id", str)
+            route_refs.append((clusters[-1], el))
+    for cluster, el in route_refs:
+        ref = el.attrs["id"]
+        # PEDSIM files also send agents to a queue with <addwaypoint> (freiburg's standing persons).
+        if el.tag == "addqueue" and ref in queues or el.tag == "addwaypoint" and ref not in waypoints and ref in queues:
+            cluster.route.append(("queue", ref))
+        elif el.tag == "addwaypoint" and ref in waypoints:
+            cluster.route.append(("waypoint", ref))
+        else:
+            known = sorted(queues if el.tag == "addqueue" else waypoints)
+            raise ScenarioError(f"{path}:{el.line}: <{el.tag} id={ref!r}> names no known id (known: {known})")
+    wall_array = np.asarray(walls, dtype=np.float64).reshape(-1, 4)  # (W, 4)
+    wp_start, wp_goal = waypoints.get("robot_start"), waypoints.get("robot_goal")
+    return Scenario(
+        name=name or path.stem,
+        walls=wall_array,
+        waypoints=waypoints,
+        queues=queues,
+        agents=[c for c in clusters if c.type != ROBOT_TYPE],
+        start=None if wp_start is None else np.array([wp_start.x, wp_start.y]),
+        goal=None if wp_goal is None else np.array([wp_goal.x, wp_goal.y]),
+        bounds=compute_bounds(wall_array, [(w.x, w.y) for w in waypoints.values()]),
+        source=str(path),
+    )
+
+
+def compute_bounds(walls: np.ndarray, points) -> tuple[float, float, float, float]:
+    """(xmin, ymin, xmax, ymax) over the wall end points (W, 4) and extra (x, y) points."""
+    xy = np.concatenate([walls.reshape(-1, 2), np.asarray(list(points), dtype=np.float64).reshape(-1, 2)])
+    if len(xy) == 0:
+        raise ScenarioError("scenario has no walls and no waypoints: cannot tell its bounds")
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+# ------------------------------------------------------------------------------------------- named worlds
+def scenario_search_path(scenario_dir: str | Path | None = None) -> list[Path]:
+    """Folders searched for named worlds: `scenario_dir`, else $CROWDFM_SCENARIO_PATH, else the shared
+    scenarios; the package's own worlds always last."""
+    if scenario_dir is not None:
+        dirs = [Path(scenario_dir)]
+    elif os.environ.get("CROWDFM_SCENARIO_PATH"):
+        dirs = [Path(p) for p in os.environ["CROWDFM_SCENARIO_PATH"].split(os.pathsep) if p]
+    else:
+        shared = shared_subdir("scenarios")
+        dirs = [] if shared is None else [shared]
+    return [d.expanduser() for d in dirs] + [WORLDS_DIR]
+
+
+def list_worlds(scenario_dir: str | Path | None = None) -> dict[str, Path]:
+    """{name: file} of every world on the search path (first folder wins), aliases included."""
+    worlds: dict[str, Path] = {}
+    for d in scenario_search_path(scenario_dir):
+        if d.is_dir():
+            for f in sorted(d.glob("*.xml")):
+                worlds.setdefault(f.stem, f)
+    for alias, stem in ALIASES.items():
+        if stem in worlds:
+            worlds.setdefault(alias, worlds[stem])
+    return dict(sorted(worlds.items()))
+
+
+def _resolve(name_or_path: str | Path, scenario_dir) -> tuple[Path, str]:
+    p = Path(name_or_path).expanduser()
+    if p.suffix == ".xml" or p.is_file():
+        if not p.is_file():
+            raise ScenarioError(f"scenario file {p} does not exist")
+        return p, p.stem
+    worlds = list_worlds(scenario_dir)
+    name = str(name_or_path)
+    if name not in worlds:
+        dirs = ", ".join(str(d) for d in scenario_search_path(scenario_dir))
+        raise ScenarioError(f"unknown world {name!r}; known worlds: {', '.join(worlds) or 'none'} (searched {dirs})")
+    return worlds[name], name
+
+
+def rescale_counts(counts: list[int], total: int) -> list[int]:
+    """Counts proportional to `counts` summing exactly to `total` (largest-remainder rounding, ties to the
+    earlier cluster)."""
+    if total < 0:
+        raise ScenarioError(f"agents must be >= 0, got {total}")
+    counts_arr = np.asarray(counts, dtype=np.int64)
+    old = int(counts_arr.sum())
+    if old == 0:
+        if total == 0:
+            return [0] * len(counts)
+        raise ScenarioError(f"cannot rescale to agents={total}: the scenario has no pedestrian clusters")
+    exact = counts_arr * total / old  # (K,)
+    base = np.floor(exact).astype(np.int64)
+    short = total - int(base.sum())
+    order = np.argsort(-(exact - base), kind="stable")
+    base[order[:short]] += 1
+    return base.tolist()
+
+
+def validate_point(scenario: Scenario, which: str, point) -> np.ndarray:
+    """`point` as a (2,) array, checked finite, on the map and clear of every wall by the robot radius."""
+    arr = np.asarray(point, dtype=np.float64).reshape(-1)
+    if arr.shape != (2,):
+        raise ScenarioError(f"{which} must be two numbers (x, y), got {point!r}")
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(f"{which} must be finite, got ({arr[0]}, {arr[1]})")
+    xmin, ymin, xmax, ymax = scenario.bounds
+    m = MAP_MARGIN
+    if not (xmin - m <= arr[0] <= xmax + m and ymin - m <= arr[1] <= ymax + m):
+        raise ScenarioError(
+            f"{which} ({arr[0]:g}, {arr[1]:g}) is off the map of {scenario.name} "
+            f"(x in [{xmin:g}, {xmax:g}], y in [{ymin:g}, {ymax:g}], margin {m:g} m)"
+        )
+    if len(scenario.walls):
+        k, _, d = nearest_walls(arr[None], scenario.walls)
+        k, d = int(k[0]), float(d[0])
+        if d < ROBOT_RADIUS:
+            raise ScenarioError(
+                f"{which} ({arr[0]:g}, {arr[1]:g}) is {d:.2f} m from wall {k} {scenario.walls[k].tolist()} "
+                f"of {scenario.name}; it must keep the robot radius {ROBOT_RADIUS} m clear"
+            )
+    return arr
+
+
+def nearest_walls(points: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points (P, 2) and segments walls (W >= 1, 4): the index (P,) of the nearest segment, the closest
+    point on it (P, 2) and the distance (P,)."""
+    ax, ay, bx, by = (walls[:, k] for k in range(4))  # (W,)
+    abx, aby = bx - ax, by - ay
+    inv_len2 = 1.0 / np.maximum(abx * abx + aby * aby, 1e-12)
+    px, py = points[:, :1], points[:, 1:]  # (P, 1)
+    t = np.clip(((px - ax) * abx + (py - ay) * aby) * inv_len2, 0.0, 1.0)  # (P, W)
+    cx, cy = ax + t * abx, ay + t * aby
+    d2 = (px - cx) ** 2 + (py - cy) ** 2
+    k = np.argmin(d2, axis=1)
+    rows = np.arange(len(points))
+    closest = np.stack([cx[rows, k], cy[rows, k]], axis=1)
+    return k, closest, np.sqrt(d2[rows, k])
+
+
+def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, goal=None) -> Scenario:
+    """Apply the pedestrian count, fill in start/goal (caller, file, paper defaults) and validate them."""
+    if agents is not None:
+        if isinstance(agents, bool) or int(agents) != agents:
+            raise ScenarioError(f"agents must be an integer, got {agents!r}")
+        for cluster, n in zip(scenario.agents, rescale_counts([c.n for c in scenario.agents], int(agents))):
+            cluster.n = n
+    stem = Path(scenario.source).stem
+    default = next((sg for prefix, sg in DEFAULT_START_GOAL.items() if stem.startswith(prefix)), (None, None))
+    for which, given in (("start", start), ("goal", goal)):
+        value = given if given is not None else getattr(scenario, which)
+        if value is None:
+            value = default[0 if which == "start" else 1]
+        if which == "goal" and given is None and value is not None:
+            for prefix, (wrong, right) in GOAL_CORRECTIONS.items():
+                if stem.startswith(prefix) and np.allclose(value, wrong):
+                    value = right
+        if value is None:
+            raise ScenarioError(
+                f"world {scenario.name} ({scenario.source}) has no robot_{which} waypoint: "
+                f"give one with --{which} X Y"
+            )
+        setattr(scenario, which, validate_point(scenario, which, value))
+    return scenario
+
+
+def load_scenario(
+    name_or_path: str | Path,
+    scenario_dir: str | Path | None = None,
+    agents: int | None = None,
+    start=None,
+    goal=None,
+) -> Scenario:
+    """A named world (see `list_worlds`) or a scenario file, with `agents` pedestrians in total if given
+    (cluster counts rescaled) and the robot's start/goal (caller, else the file, else the paper's)."""
+    path, name = _resolve(name_or_path, scenario_dir)
+    return finish_scenario(parse_scenario_file(path, name), agents=agents, start=start, goal=goal)
+
+
+def worlds_command(scenario_dir: str | None = None) -> int:
+    """List the named worlds found on the scenario path with their pedestrian counts.
+
+    Args:
+        scenario_dir: folder of PEDSIM scenario files searched first (default: $CROWDFM_SCENARIO_PATH, else
+            the shared scenarios); the package's own worlds are always listed.
+    """
+    worlds = list_worlds(scenario_dir)
+    print(f"{'world':<18} {'pedestrians':>11}  file")
+    for name, path in worlds.items():
+        try:
+            count = str(parse_scenario_file(path).num_pedestrians)
+        except ScenarioError as e:
+            count = f"error: {e}"
+        print(f"{name:<18} {count:>11}  {path}")
+    return 0
