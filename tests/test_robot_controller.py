@@ -54,6 +54,8 @@ def test_controller_brakes_on_unsafe_plan_and_applies_command():
     p = _plan_line(1.0, 0.0)
     p.safe = False
     assert ctl.command(p) == (0.0, 0.0)
+    p.command = (1.0, 0.0)
+    assert ctl.command(p) == (0.0, 0.0)  # unsafe brakes even when the plan carries a command
     p.safe, p.command = True, (5.0, -9.0)
     assert ctl.command(p) == (1.0, -1.5)
 

@@ -43,11 +43,11 @@ class Controller:
 
     def command(self, plan: Plan) -> tuple[float, float]:
         cfg = self.config
+        if not plan.safe:  # an unsafe plan always brakes, whatever command it carries
+            return 0.0, 0.0
         if plan.command is not None:
             v, w = plan.command
             return float(np.clip(v, 0.0, cfg.v_max)), float(np.clip(w, -cfg.omega_max, cfg.omega_max))
-        if not plan.safe:
-            return 0.0, 0.0
         pts = (self._P @ np.asarray(plan.coeffs, np.float64).T)  # (2, 2): position at speed_time, lookahead
         start = np.asarray(plan.coeffs, np.float64)[:, 0]
         speed = float(np.linalg.norm(pts[0] - start)) / cfg.speed_time
