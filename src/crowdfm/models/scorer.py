@@ -1,0 +1,183 @@
+"""The learned scoring function (paper III-D.2): pick, among K candidate trajectories, the most human-like one.
+
+    scorer = Scorer(ScorerConfig())
+    logits = scorer(inputs, candidates, candidates_mask)      # inputs: crowdfm.models.inputs batch -> (B, K)
+    tokens = scorer.encode(inputs)                             # or encode once ...
+    logits = scorer.score(candidates, tokens, candidates_mask)  # ... and score several candidate sets
+    loss = scorer_loss(logits, paths, expert_path, optimizer_cost, lam=0.1, candidates_mask=mask)
+
+Architecture:
+    trajectory encoder : candidate (2, n+1) normalised -> 1D convs over the control points -> mean pool -> MLP
+                         -> one token per candidate (B, K, D)
+    context encoder    : `crowdfm.models.encoders.ContextEncoder`, the flow model's (static, dynamic, goal and,
+                         if enabled, velocity tokens) -> (B, T, D_ctx), projected to D when the widths differ
+    modality types     : a learned embedding added per token kind: traj, static, dynamic, goal (, velocity)
+    fusion             : Transformer encoder (8 heads, 4 layers) over [K trajectory tokens, T context tokens]
+    head               : MLP on each trajectory output token -> one logit per candidate
+
+There is no positional encoding over the candidates, so the scorer is permutation-equivariant: permuting the
+candidates permutes the logits. Padded candidates (mask False) are key-padding-masked (no other token attends
+to them) and get logit -inf. The scorer owns a `Normalizer`: candidates are normalised with its xi statistics
+and the raw inputs with its input statistics before the context encoder. To borrow the flow model's encoders
+(as the paper does), copy them: `scorer.encoder.load_state_dict(flow.encoder.state_dict())` and
+`scorer.normalizer.load_state_dict(flow.normalizer.state_dict())` (same `EncoderConfig`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from crowdfm.errors import ConfigError, CrowdFMError
+from crowdfm.models.encoders import ContextEncoder, EncoderConfig, mlp, transformer
+from crowdfm.models.normalizer import Normalizer
+
+
+@dataclass
+class ScorerConfig:
+    """Widths and depths of the scorer."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """the context encoder (the same architecture as the flow model's)"""
+    num_coeffs: int = 11
+    """Bernstein coefficients per axis of a candidate (order + 1)"""
+    d_model: int = 64
+    """width D of the scorer's tokens"""
+    traj_channels: int = 64
+    """channels of the trajectory encoder's 1D convolutions"""
+    traj_layers: int = 2
+    """number of 1D convolutions (kernel 3) over the control points"""
+    num_heads: int = 8
+    """attention heads of the fusion Transformer"""
+    num_layers: int = 4
+    """layers of the fusion Transformer"""
+    ff_mult: int = 2
+    """Transformer feed-forward width as a multiple of d_model"""
+    dropout: float = 0.0
+    """dropout inside the Transformer"""
+    min_std: float = 1e-3
+    """floor of the normaliser's standard deviations"""
+
+    def __post_init__(self):
+        if isinstance(self.encoder, dict):
+            self.encoder = EncoderConfig(**self.encoder)
+        for name in ("num_coeffs", "d_model", "traj_channels", "traj_layers", "num_heads", "num_layers", "ff_mult"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"ScorerConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.num_coeffs < 3:
+            raise ConfigError(f"ScorerConfig.num_coeffs must be >= 3, got {self.num_coeffs!r}")
+        if self.d_model % self.num_heads:
+            raise ConfigError(f"ScorerConfig.d_model={self.d_model} must be divisible by num_heads={self.num_heads}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"ScorerConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        if not self.min_std > 0:
+            raise ConfigError(f"ScorerConfig.min_std must be positive, got {self.min_std!r}")
+
+
+class TrajectoryEncoder(nn.Module):
+    """Normalised candidates (B, K, 2, n+1) -> tokens (B, K, D): 1D convs over the control points, mean pool, MLP."""
+
+    def __init__(self, config: ScorerConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = 2
+        for _ in range(config.traj_layers):
+            layers += [nn.Conv1d(width, config.traj_channels, kernel_size=3, padding=1), nn.ReLU()]
+            width = config.traj_channels
+        self.convs = nn.Sequential(*layers)
+        self.head = mlp([config.traj_channels, config.d_model, config.d_model])
+
+    def forward(self, xi: torch.Tensor) -> torch.Tensor:
+        features = self.convs(xi.flatten(0, 1))  # (B*K, C, n+1)
+        return self.head(features.mean(dim=-1)).unflatten(0, xi.shape[:2])  # (B, K, D)
+
+
+class Scorer(nn.Module):
+    """Candidates + observation -> one logit per candidate (see the module docstring)."""
+
+    def __init__(self, config: ScorerConfig | None = None):
+        super().__init__()
+        self.config = config or ScorerConfig()
+        cfg, d = self.config, self.config.d_model
+        self.normalizer = Normalizer(cfg.num_coeffs, cfg.min_std)
+        self.encoder = ContextEncoder(cfg.encoder)
+        self.context_proj = nn.Identity() if cfg.encoder.d_model == d else nn.Linear(cfg.encoder.d_model, d)
+        self.trajectory = TrajectoryEncoder(cfg)
+        # row 0: trajectory tokens; rows 1..T: the context tokens in the encoder's order
+        self.modality = nn.Parameter(0.02 * torch.randn(1 + cfg.encoder.num_tokens, d))
+        self.fusion = transformer(d, cfg.num_heads, cfg.num_layers, cfg.ff_mult, cfg.dropout)
+        self.head = mlp([d, d, 1])
+
+    def encode(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Raw input batch (`crowdfm.models.inputs`) -> context tokens (B, T, D_ctx); normalises the inputs."""
+        tokens, _ = self.encoder(self.normalizer.normalize_inputs(inputs))
+        return tokens
+
+    def score(self, candidates: torch.Tensor, context: torch.Tensor, candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """candidates (B, K, 2, n+1) metres, ego frame; context tokens (B, T, D_ctx); candidates_mask (B, K) bool
+        (True = real) -> logits (B, K), -inf where masked."""
+        b, k = candidates.shape[:2]
+        if candidates.shape[2:] != (2, self.config.num_coeffs):
+            raise CrowdFMError(f"candidates must have shape (B, K, 2, {self.config.num_coeffs}), got {tuple(candidates.shape)}")
+        if context.ndim != 3 or context.shape[0] != b or context.shape[1] != self.modality.shape[0] - 1:
+            raise CrowdFMError(f"context must have shape ({b}, {self.modality.shape[0] - 1}, D), got {tuple(context.shape)}")
+        if candidates_mask is None:
+            candidates_mask = torch.ones(b, k, dtype=torch.bool, device=candidates.device)
+        if candidates_mask.shape != (b, k):
+            raise CrowdFMError(f"candidates_mask must have shape ({b}, {k}), got {tuple(candidates_mask.shape)}")
+        empty = ~candidates_mask.any(dim=1)
+        if empty.any():
+            raise CrowdFMError(f"candidates_mask rows {empty.nonzero().flatten().tolist()[:5]} have no real candidate")
+        # zero the padded candidates, so that a NaN there cannot leak through 0-weight attention
+        xi = torch.where(candidates_mask[..., None, None], candidates, 0.0)
+        traj = self.trajectory(self.normalizer.normalize_xi(xi)) + self.modality[0]  # (B, K, D)
+        ctx = self.context_proj(context) + self.modality[1:]  # (B, T, D)
+        ignore = torch.cat([~candidates_mask, torch.zeros(b, ctx.shape[1], dtype=torch.bool, device=ctx.device)], 1)
+        out = self.fusion(torch.cat([traj, ctx], dim=1), src_key_padding_mask=ignore)  # (B, K+T, D)
+        logits = self.head(out[:, :k]).squeeze(-1)  # (B, K)
+        return logits.masked_fill(~candidates_mask, float("-inf"))
+
+    def forward(self, inputs: dict[str, torch.Tensor], candidates: torch.Tensor,
+                candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw input batch, candidates (B, K, 2, n+1), mask (B, K) -> logits (B, K)."""
+        return self.score(candidates, self.encode(inputs), candidates_mask)
+
+
+def closest_candidate(candidate_paths: torch.Tensor, expert_path: torch.Tensor,
+                      candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The label j = argmin_k mean_t ||P_k(t) - P_expert(t)||_2 among the real candidates.
+
+    candidate_paths (B, K, N, 2), expert_path (B, N, 2), candidates_mask (B, K) -> (B,) long.
+    """
+    if candidate_paths.ndim != 4 or expert_path.shape != (candidate_paths.shape[0], *candidate_paths.shape[2:]):
+        raise CrowdFMError(f"candidate_paths (B, K, N, 2) and expert_path (B, N, 2) disagree: "
+                           f"{tuple(candidate_paths.shape)} vs {tuple(expert_path.shape)}")
+    dist = (candidate_paths - expert_path[:, None]).norm(dim=-1).mean(dim=-1)  # (B, K)
+    if candidates_mask is not None:
+        dist = dist.masked_fill(~candidates_mask, float("inf"))
+    return dist.argmin(dim=1)
+
+
+def scorer_loss(logits: torch.Tensor, candidate_paths: torch.Tensor, expert_path: torch.Tensor,
+                optimizer_cost: torch.Tensor, lam: float, candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy to the candidate closest to the expert + lam * mean expected optimizer cost.
+
+    logits (B, K), candidate_paths (B, K, N, 2), expert_path (B, N, 2), optimizer_cost (B, K) (the projection
+    residuals), candidates_mask (B, K) -> scalar.
+
+    The paper writes "+ lambda * mean(cost_optimizer)". Taken literally that term is a constant of the
+    candidates and has no gradient with respect to the scorer. We use its expectation under the scorer's
+    choice distribution, sum_k softmax(logits)_k * cost_k, whose gradient p_k (cost_k - E[cost]) lowers the
+    logits of candidates costlier than average: it regularises the choice towards low-cost candidates.
+    """
+    if logits.shape != candidate_paths.shape[:2] or optimizer_cost.shape != logits.shape:
+        raise CrowdFMError(f"logits {tuple(logits.shape)}, candidate_paths {tuple(candidate_paths.shape)} and "
+                           f"optimizer_cost {tuple(optimizer_cost.shape)} must agree on (B, K)")
+    labels = closest_candidate(candidate_paths, expert_path, candidates_mask)  # (B,)
+    cost = optimizer_cost if candidates_mask is None else torch.where(candidates_mask, optimizer_cost, 0.0)
+    expected_cost = (logits.softmax(dim=1) * cost).sum(dim=1)  # (B,)
+    return F.cross_entropy(logits, labels) + lam * expected_cost.mean()

@@ -1,0 +1,97 @@
+"""The obstacle tensors every planner builds from an Observation (CEM, the flow guidance, the crowdfm planner).
+
+One padded set per observation: the `num_static` nearest LiDAR points (velocity 0, body radius `point_radius`)
+followed by the tracked pedestrians (body radius `ped_radius`), each slot with a mask. Non-finite points and
+tracks are masked out (``Observation.sanitized``); a non-finite robot state raises CrowdFMError.
+Positions over the horizon come from constant-velocity prediction: `predict(states, times)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from crowdfm.errors import CrowdFMError
+from crowdfm.observation import Observation
+
+
+@dataclass(frozen=True)
+class ObstacleSet:
+    """Padded obstacle slots: the points first, then the pedestrians; tensors share a leading shape (...,)."""
+
+    states: torch.Tensor
+    """(..., O, 4) x, y, vx, vy at t = 0, ego frame; points have v = 0; masked rows are zero"""
+    mask: torch.Tensor
+    """(..., O) bool, True for a real obstacle"""
+    radii: torch.Tensor
+    """(..., O) body radius of each slot in m (the robot radius is not included)"""
+    num_static: int
+    """slots [0, num_static) are LiDAR points, the rest pedestrians"""
+
+    def predict(self, times: torch.Tensor) -> torch.Tensor:
+        """Positions at `times` (N,): (..., O, N, 2)."""
+        return predict(self.states, times)
+
+
+def predict(states: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """Constant-velocity prediction: states (..., O, 4) [x, y, vx, vy], times (N,) -> positions (..., O, N, 2)."""
+    times = torch.as_tensor(times, dtype=states.dtype, device=states.device)
+    return states[..., None, :2] + states[..., None, 2:] * times[:, None]
+
+
+def nearest_rows(rows: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k real rows (points (N, 2) or tracks (N, 4)) whose position (first two columns) is nearest the origin,
+    nearest first, padded with zero rows: rows (k, D), mask (k,)."""
+    dist = np.where(mask, np.linalg.norm(rows[:, :2], axis=1), np.inf)  # (N,)
+    order = np.argsort(dist, kind="stable")[:k]
+    out, out_mask = np.zeros((k, rows.shape[1]), np.float32), np.zeros(k, bool)
+    out[: len(order)] = rows[order]
+    out_mask[: len(order)] = mask[order]
+    out[~out_mask] = 0.0
+    return out, out_mask
+
+
+def build_obstacles(
+    observation: Observation | list[Observation],
+    num_static: int | None = None,
+    num_dynamic: int | None = None,
+    point_radius: float = 0.1,
+    ped_radius: float = 0.35,
+    dtype: torch.dtype = torch.float32,
+    device: str | torch.device = "cpu",
+) -> ObstacleSet:
+    """The obstacle set of one observation (tensors (O, ...)) or of a list of them (tensors (B, O, ...)).
+
+    num_static: how many nearest points to keep (None: all of the observation's point slots).
+    num_dynamic: how many nearest pedestrian tracks to keep (None: all of the observation's track slots).
+    point_radius, ped_radius: body radii given to points and pedestrians (m).
+    """
+    if isinstance(observation, Observation):
+        one = build_obstacles([observation], num_static, num_dynamic, point_radius, ped_radius, dtype, device)
+        return ObstacleSet(one.states[0], one.mask[0], one.radii[0], one.num_static)
+    if len(observation) == 0:
+        raise CrowdFMError("build_obstacles needs at least one observation, got an empty list")
+    for name, value in (("num_static", num_static), ("num_dynamic", num_dynamic)):
+        if value is not None and not (isinstance(value, int) and value >= 0):
+            raise CrowdFMError(f"{name} must be None or an integer >= 0, got {value!r}")
+    states, masks = [], []
+    for obs in observation:
+        obs = obs.sanitized()
+        pts, pts_mask = nearest_rows(obs.points, obs.points_mask, len(obs.points) if num_static is None else num_static)
+        peds, peds_mask = nearest_rows(obs.peds, obs.peds_mask, len(obs.peds) if num_dynamic is None else num_dynamic)
+        states.append(np.concatenate([np.concatenate([pts, np.zeros_like(pts)], axis=1), peds]))  # (O, 4)
+        masks.append(np.concatenate([pts_mask, peds_mask]))
+    shapes = {s.shape for s in states}
+    if len(shapes) != 1:
+        raise CrowdFMError(f"observations give different numbers of obstacle slots: {sorted(shapes)}; "
+                           "pass num_static and num_dynamic")
+    num_peds = len(peds)
+    radii = np.concatenate([np.full(len(states[0]) - num_peds, point_radius), np.full(num_peds, ped_radius)])
+    return ObstacleSet(
+        states=torch.as_tensor(np.stack(states), dtype=dtype, device=device),
+        mask=torch.as_tensor(np.stack(masks), device=device),
+        radii=torch.as_tensor(np.broadcast_to(radii, (len(states), len(radii))).copy(), dtype=dtype, device=device),
+        num_static=len(states[0]) - num_peds,
+    )

@@ -1,0 +1,264 @@
+"""PRIEST projection (DESIGN.md "PRIEST projection, as the public code does it"), batched in torch over B samples.
+
+For each candidate c_bar (Bernstein coefficients, ego frame) find a nearby trajectory c that meets the initial
+state exactly and the obstacle, speed and acceleration constraints approximately:
+
+    min_c 1/2 ||c - c_bar||^2   s.t.   A_eq c = b_eq                         (p, v, acc at t = 0; p(T) if not free_end)
+        p(t_k) - o_j(t_k) = a_j d_jk (cos alpha_jk, sin alpha_jk),  d_jk >= 1       (outside circle j, radius a_j)
+        v(t_k)   = d_vk (cos alpha_vk, sin alpha_vk),               d_vk <= v_max
+        acc(t_k) = d_ak (cos alpha_ak, sin alpha_ak),               d_ak <= a_max
+
+by PRIEST's alternating minimisation (an augmented Lagrangian with rho = 1): with alpha, d fixed, x and y
+decouple into one equality-constrained quadratic program whose KKT matrix is fixed, so it is inverted once and
+each c-update is one batched matmul; with c fixed, alpha and d have closed forms. Obstacles are circles
+(PRIEST's ellipse with a = b = robot radius + body radius); then alpha = atan2(w_y, w_x) and
+d = max(1, |w| / a), i.e. the target a d (cos alpha, sin alpha) is the offset w pushed out to the circle when
+it lies inside. Likewise the velocity target is v scaled down to |v| <= v_max, and the same for acceleration.
+
+Residual per candidate (PRIEST's "optimizer cost", after the last iteration):
+    residual = ||r_o||_F + ||r_v||_F + ||r_a||_F
+with r_o (O_active, N, 2) the position minus its obstacle target over every active slot and time, r_v (N, 2)
+and r_a (N, 2) the velocity and acceleration minus their targets; ||.||_F is the square root of the sum of
+squares over every element. It is zero exactly when all constraints hold at the N sample times.
+
+Masked obstacle slots contribute nothing, exactly. Every slot has the same constraint matrix A_o = P, so the
+quadratic term of the c-update is I + rho (m P^T P + Pdot^T Pdot + Pddot^T Pddot) where m is the number of
+*active* slots of that sample. We invert the KKT matrix once for every m = 0 .. max_obstacles and pick the
+inverse per sample; masked slots then have no row in Q, no target in q, no residual and no multiplier update.
+(The alternative, keeping a fixed Q for all slots and setting a masked slot's target to the previous iterate,
+leaves a proximal pull rho P^T P (c - c_prev) in the update, which changes the result after a finite number of
+iterations: a fully masked set would then not behave as no obstacles.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from crowdfm.errors import ConfigError, CrowdFMError
+from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
+
+
+@dataclass(frozen=True)
+class ProjectionConfig:
+    """The numbers of the projection; defaults are CrowdSurfer's PRIEST configuration."""
+
+    iterations: int = 13
+    """alternating-minimisation iterations (c-update, alpha/d update, multiplier update)"""
+    rho: float = 1.0
+    """augmented-Lagrangian weight of the obstacle, velocity and acceleration constraints"""
+    v_max: float = 1.0
+    """speed bound, m/s (the norm of the planar velocity)"""
+    a_max: float = 1.0
+    """acceleration bound, m/s^2 (the norm of the planar acceleration)"""
+    robot_radius: float = 0.3
+    """robot body radius, m: added to every obstacle's radius (a = b = robot_radius + body radius)"""
+    point_radius: float = 0.1
+    """radius given to a LiDAR point, m (a = 0.4 m: the 0.3 m wall-collision distance plus a 0.1 m margin)"""
+    ped_radius: float = 0.35
+    """radius given to a pedestrian, m (a = 0.65 m: PEDSIM's 0.35 m body; collision is counted below 0.5 m)"""
+    num_static: int = 20
+    """number of nearest LiDAR points the projection keeps as obstacles"""
+    num_dynamic: int = 10
+    """number of tracked pedestrians the projection keeps as obstacles"""
+    free_end: bool = True
+    """True: only the initial position, velocity and acceleration are equality constraints; False: also the end"""
+
+    def __post_init__(self):
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ConfigError(f"ProjectionConfig.iterations must be an integer >= 1, got {self.iterations!r}")
+        for name in ("rho", "v_max", "a_max", "robot_radius"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"ProjectionConfig.{name} must be a positive finite number, got {v!r}")
+        for name in ("point_radius", "ped_radius"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"ProjectionConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("num_static", "num_dynamic"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ConfigError(f"ProjectionConfig.{name} must be an integer >= 0, got {v!r}")
+
+    @property
+    def max_obstacles(self) -> int:
+        """The most obstacle slots one call may pass."""
+        return self.num_static + self.num_dynamic
+
+
+class Projection:
+    """`Projection(config, basis).project(coeffs, init, obstacles, mask, radii)`: see the module docstring."""
+
+    def __init__(self, config: ProjectionConfig = ProjectionConfig(), basis: BernsteinBasis = DEFAULT_BASIS):
+        self.config = config
+        self.basis = basis
+        P, Pdot, Pddot = basis.P, basis.Pdot, basis.Pddot
+        rows = [P[0], Pdot[0], Pddot[0]] + ([] if config.free_end else [P[-1]])
+        A_eq = np.stack(rows)  # (E, n+1)
+        n, e = basis.num_coeffs, A_eq.shape[0]
+        base = np.eye(n) + config.rho * (Pdot.T @ Pdot + Pddot.T @ Pddot)
+        kkt = np.zeros((config.max_obstacles + 1, n + e, n + e))
+        for m in range(config.max_obstacles + 1):  # m = number of active obstacle slots
+            kkt[m, :n, :n] = base + config.rho * m * (P.T @ P)
+            kkt[m, :n, n:] = A_eq.T
+            kkt[m, n:, :n] = A_eq
+        self._kkt_inv = np.linalg.inv(kkt)  # (max_obstacles + 1, n+E, n+E), float64
+        self._cache: dict = {}
+
+    def _tensors(self, dtype, device):
+        """KKT inverses and basis matrices as torch tensors (cached per dtype/device)."""
+        key = (dtype, str(device))
+        if key not in self._cache:
+            as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+            b = self.basis
+            self._cache[key] = (as_t(self._kkt_inv), as_t(b.P), as_t(b.Pdot), as_t(b.Pddot), as_t(b.times))
+        return self._cache[key]
+
+    @torch.no_grad()
+    def project(
+        self,
+        coeffs: torch.Tensor,
+        init: torch.Tensor,
+        obstacles: torch.Tensor,
+        mask: torch.Tensor,
+        radii: torch.Tensor,
+        end: torch.Tensor | None = None,
+        track_history: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Project B candidates.
+
+        coeffs (B, 2, n+1): the candidates c_bar, ego frame; their dtype (float32 or float64) is used throughout.
+        init (B or 1, 3, 2): position, velocity, acceleration at t = 0 (ego frame); (3, 2) is taken as (1, 3, 2).
+        obstacles (B or 1, O, 4): x, y, vx, vy at t = 0, predicted at constant velocity (points: v = 0);
+            (O, 4) is taken as (1, O, 4). O <= config.max_obstacles.
+        mask (B or 1, O) or (O,) bool: True for a real obstacle. Masked slots may hold anything, NaN included.
+        radii (B or 1, O) or (O,): body radius of each slot (the robot radius is added).
+        end (B or 1, 2): the final position, required when config.free_end is False.
+        track_history: also return info["history"] (iterations, B), the residual after each iteration.
+        Returns coeffs (B, 2, n+1), residual (B,), info with "obstacle", "velocity", "acceleration" (B,) the three
+        terms of the final residual. Not differentiable (runs under no_grad).
+        Non-finite coeffs, init, radii, end or active obstacles raise CrowdFMError naming the argument.
+        """
+        cfg = self.config
+        coeffs, init, obstacles, mask, radii, end = self._validate(coeffs, init, obstacles, mask, radii, end)
+        dtype, device = coeffs.dtype, coeffs.device
+        kkt_inv, P, Pdot, Pddot, times = self._tensors(dtype, device)
+        B, n = coeffs.shape[0], coeffs.shape[2]
+        rho = cfg.rho
+        # Layout: the axis (x, y) leads every tensor, (2, B, ...), so that elementwise work runs over contiguous
+        # (B, O, N) planes (torch on CPU is slow at broadcasting over a trailing dimension of size 2).
+
+        # Obstacles over the horizon, masked slots zeroed (their values never reach the arithmetic).
+        obstacles = torch.where(mask[..., None], obstacles, torch.zeros((), dtype=dtype, device=device))
+        states = obstacles.permute(2, 0, 1)[..., None]  # (4, B|1, O, 1)
+        o_xy = states[:2] + states[2:] * times  # (2, B|1, O, N) predicted at constant velocity
+        # Circle radius per slot, 0 for masked slots: a zero radius never pushes, so r_o = 0 there.
+        a = ((cfg.robot_radius + radii) * mask)[..., None]  # (B|1, O, 1)
+        count = mask.sum(dim=1).expand(B)  # (B,) active slots per sample
+        K_t = kkt_inv[count].transpose(1, 2)  # (B, n+E, n+E) per-sample KKT inverse, transposed
+        M = torch.cat([P, Pdot, Pddot])  # (3N, n): positions, velocities, accelerations
+        N = P.shape[0]
+        weight = torch.ones(B, 3 * N, dtype=dtype, device=device)  # (B, 3N) target x gets the weight m
+        weight[:, :N] = count[:, None].to(dtype)
+        bound = torch.cat([torch.full((N,), cfg.v_max), torch.full((N,), cfg.a_max)]).to(dtype=dtype, device=device)
+
+        b_eq = init.expand(B, -1, -1)  # (B, 3, 2) rows: position, velocity, acceleration
+        if not cfg.free_end:
+            b_eq = torch.cat([b_eq, end.expand(B, -1)[:, None, :]], dim=1)  # (B, 4, 2) and the end point
+        b_eq = b_eq.permute(2, 0, 1)  # (2, B, E)
+        c_bar = coeffs.transpose(0, 1)  # (2, B, n)
+
+        def residuals(c):
+            """alpha/d step at coefficients c (2, B, n): R = [sum_j r_o, r_v, r_a] (2, B, 3N), states (2, B, 3N),
+            and the obstacle push factor s (B, O, N) with r_o = -w s (w: offset from the obstacle)."""
+            xva = c @ M.T  # (2, B, 3N) positions, velocities, accelerations at the sample times
+            w = xva[:, :, None, :N] - o_xy  # (2, B, O, N) offset from each obstacle
+            dist = torch.sqrt(w[0] * w[0] + w[1] * w[1])  # (B, O, N)
+            if dist.numel() and dist.amin() == 0:  # rare: atan2(0, 0) = 0 pushes a point on a centre along +x
+                on_centre = (dist == 0).to(dtype)
+                w = torch.stack([w[0] + on_centre, w[1]])
+                dist = dist + on_centre
+            s = (a / dist - 1).clamp_(min=0.0)  # (B, O, N): r_o = w - a d (cos, sin) = -w s
+            va = xva[..., N:]  # (2, B, 2N)
+            norm = torch.sqrt(va[0] * va[0] + va[1] * va[1])  # (B, 2N)
+            R = torch.cat([-(w * s).sum(dim=2), va * (1 - bound / norm).clamp_(min=0.0)], dim=2)  # (2, B, 3N)
+            return R, xva, dist * s
+
+        def residual_norms(R, push):
+            """||r_o||_F, ||r_v||_F, ||r_a||_F per sample: 3 x (B,)."""
+            r_o = torch.sqrt((push * push).sum(dim=(1, 2)))  # |r_o| = |w| s at every (slot, time)
+            r_v = torch.sqrt((R[..., N:2 * N] ** 2).sum(dim=(0, 2)))
+            r_a = torch.sqrt((R[..., 2 * N:] ** 2).sum(dim=(0, 2)))
+            return r_o, r_v, r_a
+
+        # Initialisation from c_bar: alpha, d (the targets), lambda = 0. Targets = weight * states - R,
+        # i.e. sum_j b_oj = m x - sum_j r_oj for the obstacles, v - r_v, acc - r_a.
+        R, xva, push = residuals(c_bar)
+        lam = torch.zeros_like(c_bar)  # (2, B, n) multipliers
+        history = []
+        for it in range(cfg.iterations):
+            rhs_c = c_bar + lam + rho * ((xva * weight - R) @ M)  # (2, B, n) = -q
+            rhs = torch.cat([rhs_c, b_eq], dim=2)  # (2, B, n+E)
+            c = (rhs[:, :, None, :] @ K_t).squeeze(2)[..., :n]  # (2, B, n) the c-update
+            R, xva, push = residuals(c)  # the alpha/d update
+            lam = lam - rho * (R @ M)  # the multiplier update
+            if track_history or it == cfg.iterations - 1:
+                history.append(sum(residual_norms(R, push)))
+        r_o, r_v, r_a = residual_norms(R, push)
+        info = {"obstacle": r_o, "velocity": r_v, "acceleration": r_a}
+        if track_history:
+            info["history"] = torch.stack(history)
+        return c.transpose(0, 1).contiguous(), history[-1], info
+
+    def _validate(self, coeffs, init, obstacles, mask, radii, end):
+        """Shapes, dtypes and finiteness; returns the inputs as batched tensors of coeffs' dtype."""
+        cfg, n = self.config, self.basis.num_coeffs
+        if not isinstance(coeffs, torch.Tensor) or coeffs.dtype not in (torch.float32, torch.float64):
+            raise CrowdFMError(f"coeffs must be a float32 or float64 torch tensor, got {type(coeffs).__name__} "
+                               f"{getattr(coeffs, 'dtype', '')}")
+        if coeffs.ndim != 3 or coeffs.shape[1:] != (2, n) or coeffs.shape[0] < 1:
+            raise CrowdFMError(f"coeffs must have shape (B, 2, {n}), got {tuple(coeffs.shape)}")
+        dtype, device, B = coeffs.dtype, coeffs.device, coeffs.shape[0]
+        as_t = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
+        init, obstacles, radii = as_t(init), as_t(obstacles), as_t(radii)
+        mask = torch.as_tensor(mask, device=device)
+        if init.ndim == 2:
+            init = init[None]
+        if obstacles.ndim == 2:
+            obstacles = obstacles[None]
+        if mask.ndim == 1:
+            mask = mask[None]
+        if radii.ndim == 1:
+            radii = radii[None]
+        if init.ndim != 3 or init.shape[1:] != (3, 2) or init.shape[0] not in (1, B):
+            raise CrowdFMError(f"init must have shape (B or 1, 3, 2) with B = {B}, got {tuple(init.shape)}")
+        if obstacles.ndim != 3 or obstacles.shape[2] != 4 or obstacles.shape[0] not in (1, B):
+            raise CrowdFMError(f"obstacles must have shape (B or 1, O, 4) with B = {B}, got {tuple(obstacles.shape)}")
+        O = obstacles.shape[1]
+        if O > cfg.max_obstacles:
+            raise CrowdFMError(f"obstacles has {O} slots, more than ProjectionConfig.max_obstacles = {cfg.max_obstacles}")
+        if mask.dtype != torch.bool or mask.ndim != 2 or mask.shape[1] != O or mask.shape[0] not in (1, B):
+            raise CrowdFMError(f"mask must be a bool tensor of shape (B or 1, {O}), got {mask.dtype} {tuple(mask.shape)}")
+        if radii.ndim != 2 or radii.shape[1] != O or radii.shape[0] not in (1, B):
+            raise CrowdFMError(f"radii must have shape ({O},) or (B or 1, {O}), got {tuple(radii.shape)}")
+        for name, value in (("coeffs", coeffs), ("init", init), ("radii", radii)):
+            if not torch.isfinite(value).all():
+                raise CrowdFMError(f"{name} must be finite, got {value[~torch.isfinite(value)][:3].tolist()}")
+        if (radii < 0).any():
+            raise CrowdFMError(f"radii must be >= 0, got {radii[radii < 0][:3].tolist()}")
+        bad = mask & ~torch.isfinite(obstacles).all(dim=-1)
+        if bad.any():
+            b, o = (int(i) for i in bad.nonzero()[0])
+            raise CrowdFMError(f"obstacles[{b}, {o}] is active but not finite: {obstacles[b, o].tolist()}")
+        if not cfg.free_end:
+            if end is None:
+                raise CrowdFMError("end is required when ProjectionConfig.free_end is False")
+            end = as_t(end)
+            end = end[None] if end.ndim == 1 else end
+            if end.ndim != 2 or end.shape[1] != 2 or end.shape[0] not in (1, B):
+                raise CrowdFMError(f"end must have shape (B or 1, 2) with B = {B}, got {tuple(end.shape)}")
+            if not torch.isfinite(end).all():
+                raise CrowdFMError(f"end must be finite, got {end.tolist()[:3]}")
+        return coeffs, init, obstacles, mask, radii, end

@@ -1,0 +1,324 @@
+"""Train the flow model on an expert dataset (`crowdfm train-flow`).
+
+    train_flow(data="data/expert", out="runs/flow", steps=20000)      # CLI entry point
+    fit_flow(train_set, val_set, "runs/flow", TrainFlowConfig(...))   # the same on Dataset objects
+
+Each dataset item is a dict with the Observation fields, `expert_coeffs (M, 2, n+1)` and
+`expert_mask (M,)` (at least one True); every time an item is drawn one of its valid expert modes is
+chosen at random (seeded). The normaliser is fitted on the training split before the first step.
+AdamW with linear warm-up then cosine decay; optional EMA weights (those are exported). Every
+`ckpt_every` steps the folder `out` receives the exported model (`model.safetensors`, `config.json`,
+see `crowdfm.models.checkpoint`), `training_state.pt` (everything needed to resume bit for bit:
+model, optimiser, schedule, EMA, step, RNG states), `history.json` and `loss.png`.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from crowdfm.errors import CheckpointError, ConfigError, DataError
+from crowdfm.models.checkpoint import atomic_write, check_config, load_training_state, save_model, save_training_state
+from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss
+from crowdfm.models.inputs import INPUT_KEYS, inputs_from_dict
+
+
+@dataclass
+class TrainFlowConfig:
+    """Optimisation settings of `fit_flow`."""
+
+    steps: int = 20000
+    """total optimisation steps"""
+    batch_size: int = 256
+    """samples per step (drawn with replacement)"""
+    lr: float = 1e-3
+    """peak AdamW learning rate"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay"""
+    warmup: int = 500
+    """linear learning-rate warm-up steps before the cosine decay"""
+    grad_clip: float = 1.0
+    """clip the gradient norm to this value"""
+    ema: bool = True
+    """keep an exponential moving average of the weights and export it"""
+    ema_decay: float = 0.999
+    """EMA decay (ramped up from 0 over the first steps)"""
+    seed: int = 0
+    """seed of the data order, expert-mode choice, noise and initial weights"""
+    coupling: str = "independent"
+    """noise-data coupling: "independent" (the paper) or "ot" (minibatch optimal transport)"""
+    val_every: int = 500
+    """steps between validation losses"""
+    val_samples: int = 2048
+    """validation items used (the first ones of the split)"""
+    ckpt_every: int = 1000
+    """steps between checkpoints"""
+    norm_samples: int = 20000
+    """training items used to fit the normaliser"""
+    progress: bool = True
+    """show a tqdm progress bar"""
+    model: FlowModelConfig = field(default_factory=FlowModelConfig)
+    """the model to train"""
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "val_every", "val_samples", "ckpt_every", "norm_samples"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
+        if not (isinstance(self.warmup, int) and self.warmup >= 0):
+            raise ConfigError(f"warmup must be an integer >= 0, got {self.warmup!r}")
+        for name in ("lr", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if not self.weight_decay >= 0:
+            raise ConfigError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if self.coupling not in COUPLINGS:
+            raise ConfigError(f"coupling must be one of {COUPLINGS}, got {self.coupling!r}")
+
+
+@dataclass
+class TrainResult:
+    model: FlowModel
+    """the exported model (EMA weights when enabled), in eval mode"""
+    history: dict
+    """{"train": [loss per step], "val": [[step, loss], ...]}"""
+    out: Path
+    """the output folder"""
+
+
+def train_flow(
+    data: str,
+    out: str,
+    steps: int = 20000,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    weight_decay: float = 1e-4,
+    warmup: int = 500,
+    ema: bool = True,
+    ema_decay: float = 0.999,
+    seed: int = 0,
+    coupling: Literal["independent", "ot"] = "independent",
+    val_every: int = 500,
+    ckpt_every: int = 1000,
+    resume: bool = True,
+    progress: bool = True,
+    model: FlowModelConfig = FlowModelConfig(),
+) -> TrainResult:
+    """Train the flow model on an expert dataset and export it to `out`.
+
+    Args:
+        data: expert dataset folder (train and val splits); from Python also a Dataset or a (train, val) pair.
+        out: output folder (model.safetensors, config.json, training_state.pt, history.json, loss.png).
+        steps: total optimisation steps.
+        batch_size: samples per step.
+        lr: peak AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        warmup: linear learning-rate warm-up steps before the cosine decay.
+        ema: keep and export an exponential moving average of the weights.
+        ema_decay: EMA decay.
+        seed: seed of data order, expert-mode choice, noise and initial weights.
+        coupling: "independent" (the paper) or "ot" (minibatch optimal-transport coupling).
+        val_every: steps between validation losses.
+        ckpt_every: steps between checkpoints.
+        resume: continue from out/training_state.pt when it exists.
+        progress: show a progress bar.
+        model: the model architecture.
+    """
+    config = TrainFlowConfig(
+        steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup=warmup, ema=ema,
+        ema_decay=ema_decay, seed=seed, coupling=coupling, val_every=val_every, ckpt_every=ckpt_every,
+        progress=progress, model=copy.deepcopy(model),
+    )
+    train_set, val_set = _open_datasets(data)
+    return fit_flow(train_set, val_set, out, config, resume=resume)
+
+
+def _open_datasets(data) -> tuple[Dataset, Dataset | None]:
+    if isinstance(data, tuple):
+        return data
+    if isinstance(data, Dataset):
+        return data, None
+    from crowdfm.data.dataset import ExpertDataset
+
+    return ExpertDataset(data, split="train"), ExpertDataset(data, split="val")
+
+
+# ---------------------------------------------------------------------------------------------- batches
+def collate(items: list[dict], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """Dataset items -> model inputs plus "xi" (B, 2, n+1): one valid expert mode per item, chosen with `rng`."""
+    coeffs = np.stack([np.asarray(it["expert_coeffs"], np.float32) for it in items])  # (B, M, 2, n+1)
+    mask = np.stack([np.asarray(it["expert_mask"], bool) for it in items])  # (B, M)
+    empty = np.flatnonzero(~mask.any(axis=1))
+    if empty.size:
+        raise DataError(f"dataset item {empty[0]} of the batch has no valid expert mode (expert_mask all False)")
+    scores = np.where(mask, rng.random(mask.shape), -1.0)  # a uniform choice among the valid modes
+    chosen = coeffs[np.arange(len(items)), scores.argmax(axis=1)]  # (B, 2, n+1)
+    batch = inputs_from_dict({k: np.stack([np.asarray(it[k]) for it in items]) for k in INPUT_KEYS})
+    batch["xi"] = torch.as_tensor(chosen)
+    return batch
+
+
+def fit_normalizer(model: FlowModel, dataset: Dataset, num_items: int, rng: np.random.Generator) -> None:
+    """Fit the model's normaliser on up to `num_items` random items (every valid expert mode of each)."""
+    idx = rng.choice(len(dataset), size=min(num_items, len(dataset)), replace=False)
+    items = [dataset[int(i)] for i in idx]
+    coeffs = np.stack([np.asarray(it["expert_coeffs"], np.float32) for it in items])  # (S, M, 2, n+1)
+    mask = np.stack([np.asarray(it["expert_mask"], bool) for it in items])  # (S, M)
+    inputs = inputs_from_dict({k: np.stack([np.asarray(it[k]) for it in items]) for k in INPUT_KEYS})
+    model.normalizer.fit(torch.as_tensor(coeffs[mask]), inputs)
+
+
+class EMA:
+    """An exponential moving average of a model's parameters (buffers are copied)."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.decay = decay
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.updates += 1
+        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for avg, p in zip(self.model.parameters(), model.parameters()):
+            avg.lerp_(p, 1 - decay)
+        for avg, b in zip(self.model.buffers(), model.buffers()):
+            avg.copy_(b)
+
+
+# ---------------------------------------------------------------------------------------------- the loop
+def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike, config: TrainFlowConfig, resume: bool = True) -> TrainResult:
+    """Train on `train_set`, validate on `val_set` (None: no validation), checkpoint into `out`."""
+    out = Path(out)
+    if len(train_set) == 0:
+        raise DataError("the training split is empty")
+    with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG state left as it was
+        torch.manual_seed(config.seed)
+        model = FlowModel(config.model)
+    rng = np.random.default_rng(config.seed)
+    noise = torch.Generator().manual_seed(config.seed)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, config))
+    ema = EMA(model, config.ema_decay) if config.ema else None
+    history: dict = {"train": [], "val": []}
+    step = 0
+
+    state = load_training_state(out) if resume else None
+    if state is not None:
+        check_config(config.model, FlowModelConfig.from_dict(state["model_config"]))
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        if ema is not None:
+            if state["ema"] is None:
+                raise CheckpointError(f"{out}: the saved run trained without EMA; pass ema=False or a new out folder")
+            ema.model.load_state_dict(state["ema"])
+            ema.updates = state["ema_updates"]
+        rng.bit_generator.state = state["rng"]
+        noise.set_state(state["noise"])
+        history, step = state["history"], state["step"]
+    else:
+        fit_normalizer(model, train_set, config.norm_samples, np.random.default_rng([config.seed, 1]))
+        if ema is not None:
+            ema.update(model)
+
+    def exported() -> FlowModel:
+        return ema.model if ema is not None else model
+
+    def checkpoint() -> None:
+        save_training_state(out, {
+            "model_config": config.model.to_dict(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "schedule": schedule.state_dict(), "ema": ema.model.state_dict() if ema else None,
+            "ema_updates": ema.updates if ema else 0, "rng": rng.bit_generator.state, "noise": noise.get_state(),
+            "history": history, "step": step,
+        })
+        save_model(exported(), out)
+        atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))
+        plot_history(history, out / "loss.png")
+
+    bar = tqdm(total=config.steps, initial=step, disable=not config.progress, desc="train-flow", dynamic_ncols=True)
+    while step < config.steps:
+        model.train()
+        batch = collate([train_set[int(i)] for i in rng.integers(0, len(train_set), config.batch_size)], rng)
+        loss = cfm_loss(model, batch, noise, config.coupling)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        schedule.step()
+        if ema is not None:
+            ema.update(model)
+        step += 1
+        history["train"].append(loss.item())
+        if val_set is not None and (step % config.val_every == 0 or step == config.steps):
+            history["val"].append([step, validation_loss(exported(), val_set, config)])
+        if step % config.ckpt_every == 0 or step == config.steps:
+            checkpoint()
+        bar.update(1)
+        bar.set_postfix(loss=f"{history['train'][-1]:.4f}", val=f"{history['val'][-1][1]:.4f}" if history["val"] else "-")
+    bar.close()
+    if state is not None and state["step"] >= config.steps:
+        save_model(exported(), out)  # a finished run: make sure the export is there
+    return TrainResult(exported().eval(), history, out)
+
+
+def _lr_factor(step: int, config: TrainFlowConfig) -> float:
+    if step < config.warmup:
+        return (step + 1) / config.warmup
+    progress = (step - config.warmup) / max(1, config.steps - config.warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+@torch.no_grad()
+def validation_loss(model: FlowModel, val_set: Dataset, config: TrainFlowConfig) -> float:
+    """CFM loss on the first `val_samples` items, with fixed mode choices and noise (comparable over time)."""
+    was_training = model.training
+    model.eval()
+    rng = np.random.default_rng([config.seed, 2])
+    noise = torch.Generator().manual_seed(config.seed + 2)
+    n = min(config.val_samples, len(val_set))
+    total = 0.0
+    for start in range(0, n, config.batch_size):
+        idx = range(start, min(n, start + config.batch_size))
+        batch = collate([val_set[i] for i in idx], rng)
+        total += float(cfm_loss(model, batch, noise, config.coupling)) * len(idx)
+    model.train(was_training)
+    return total / n
+
+
+def plot_history(history: dict, path: Path) -> None:
+    """Training loss (raw and smoothed) and validation loss against step, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    train = np.asarray(history["train"])
+    steps = np.arange(1, len(train) + 1)
+    ax.plot(steps, train, color="tab:blue", alpha=0.25, lw=0.8)
+    window = max(1, len(train) // 50)
+    if len(train) >= window:
+        smooth = np.convolve(train, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1:], smooth, color="tab:blue", label="train")
+    if history["val"]:
+        val = np.asarray(history["val"])
+        ax.plot(val[:, 0], val[:, 1], "o-", color="tab:orange", label="val")
+    ax.set(xlabel="step", ylabel="CFM loss", yscale="log", title="flow training")
+    ax.legend()
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
+    plt.close(fig)

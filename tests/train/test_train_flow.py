@@ -1,0 +1,138 @@
+"""The flow training loop on a tiny in-memory dataset: overfitting, resume after a kill, outputs, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from crowdfm.errors import ConfigError, DataError
+from crowdfm.models.checkpoint import load_model
+from crowdfm.models.encoders import EncoderConfig
+from crowdfm.models.flow import FlowModelConfig, sample
+from crowdfm.models.inputs import observation_batch
+from crowdfm.models.unet import UNetConfig
+from crowdfm.observation import Observation
+from crowdfm.train import flow as train_module
+from crowdfm.train.flow import TrainFlowConfig, collate, fit_flow, train_flow
+from crowdfm.trajectory import DEFAULT_BASIS
+
+TINY = FlowModelConfig(encoder=EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1), unet=UNetConfig(channels=(16, 32), time_dim=8))
+FORWARD = DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0)).astype(np.float32)
+LEFT = DEFAULT_BASIS.fit(np.stack([np.sin(DEFAULT_BASIS.tau) * 2.5, (1 - np.cos(DEFAULT_BASIS.tau)) * 2.5], axis=1)).astype(np.float32)
+
+
+class TwoTargets(Dataset):
+    """Goal ahead -> FORWARD, goal to the left -> LEFT; the valid expert sits in a random slot of three,
+    the other slots hold junk that is masked out."""
+
+    def __init__(self, n: int, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        self.items = []
+        for i in range(n):
+            obs = Observation.empty(goal=(5.0, 0.0) if i % 2 == 0 else (0.0, 5.0))
+            obs.points[:3] = rng.normal(size=(3, 2)) + (3, 0)
+            obs.points_mask[:3] = True
+            coeffs = rng.normal(size=(3, 2, 11)).astype(np.float32) * 20  # junk
+            mask = np.zeros(3, bool)
+            slot = rng.integers(3)
+            coeffs[slot], mask[slot] = (FORWARD if i % 2 == 0 else LEFT), True
+            self.items.append({**obs.as_dict(), "expert_coeffs": coeffs, "expert_mask": mask})
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+def test_collate_picks_only_valid_modes_uniformly():
+    item = TwoTargets(1).items[0]
+    item = {**item, "expert_coeffs": np.arange(3, dtype=np.float32)[:, None, None] * np.ones((3, 2, 11), np.float32),
+            "expert_mask": np.array([True, False, True])}
+    batch = collate([item] * 400, np.random.default_rng(0))
+    chosen = batch["xi"][:, 0, 0].numpy()
+    assert set(np.unique(chosen)) == {0.0, 2.0}
+    assert 0.4 < np.mean(chosen == 0.0) < 0.6
+    assert batch["points"].shape == (400, 100, 2)
+    with pytest.raises(DataError, match="no valid expert mode"):
+        collate([{**item, "expert_mask": np.zeros(3, bool)}], np.random.default_rng(0))
+
+
+def test_overfits_two_targets_and_samples_land_on_them(tmp_path):
+    torch.set_num_threads(1)
+    config = TrainFlowConfig(steps=150, batch_size=32, lr=5e-3, warmup=20, ema_decay=0.98, val_every=50,
+                             ckpt_every=150, progress=False, model=TINY)
+    result = fit_flow(TwoTargets(8), TwoTargets(4, seed=1), tmp_path, config)
+    train = np.asarray(result.history["train"])
+    assert train[-30:].mean() < train[:10].mean() / 10
+    assert [s for s, _ in result.history["val"]] == [50, 100, 150]
+    model = result.model
+    inputs = observation_batch([Observation.empty(goal=(5.0, 0.0)), Observation.empty(goal=(0.0, 5.0))])
+    inputs["points"][:, :3] = torch.tensor([[3.0, 0.0]])
+    inputs["points_mask"][:, :3] = True
+    out = sample(model, model.encode(inputs), 16, steps=5, generator=torch.Generator().manual_seed(0))
+    for row, target in enumerate([FORWARD, LEFT]):
+        err = np.linalg.norm(DEFAULT_BASIS.positions(out[row].numpy()) - DEFAULT_BASIS.positions(target), axis=-1)
+        assert np.median(err) < 0.25, (row, np.median(err))
+
+
+def test_resume_after_a_kill_is_bit_identical(tmp_path, monkeypatch):
+    config = TrainFlowConfig(steps=12, batch_size=8, warmup=2, val_every=4, ckpt_every=6, progress=False, model=TINY, coupling="ot")
+    whole = fit_flow(TwoTargets(6), TwoTargets(2, seed=1), tmp_path / "whole", config)
+
+    real_save = train_module.save_model
+
+    def killed(model, directory):  # dies right after the first training state is on disk
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module, "save_model", killed)
+    with pytest.raises(KeyboardInterrupt):
+        fit_flow(TwoTargets(6), TwoTargets(2, seed=1), tmp_path / "killed", config)
+    monkeypatch.setattr(train_module, "save_model", real_save)
+    resumed = fit_flow(TwoTargets(6), TwoTargets(2, seed=1), tmp_path / "killed", config)
+    assert resumed.history == whole.history
+    for name, value in whole.model.state_dict().items():
+        assert torch.equal(value, resumed.model.state_dict()[name]), name
+    with pytest.raises(Exception, match="unet.channels"):  # a different model refuses to resume
+        other = TrainFlowConfig(**{**config.__dict__, "model": FlowModelConfig(encoder=TINY.encoder, unet=UNetConfig(channels=(16,), time_dim=8))})
+        fit_flow(TwoTargets(6), None, tmp_path / "killed", other)
+
+
+def test_train_flow_entry_point_writes_outputs(tmp_path):
+    result = train_flow((TwoTargets(4), TwoTargets(2, seed=1)), str(tmp_path), steps=4, batch_size=4, warmup=1,
+                        val_every=2, ckpt_every=2, progress=False, model=TINY, ema=False)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"model.safetensors", "config.json", "training_state.pt", "history.json", "loss.png"} <= names
+    assert len(json.loads((tmp_path / "history.json").read_text())["train"]) == 4
+    loaded = load_model(tmp_path, expected=TINY)
+    for name, value in result.model.state_dict().items():
+        assert torch.equal(value, loaded.state_dict()[name])
+    assert loaded.normalizer.xi_std[0, 1] > 0.01  # fitted from the training split, not the identity
+    assert (tmp_path / "loss.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_cli_signature_parses_and_config_validates():
+    tyro = pytest.importorskip("tyro")
+    with pytest.raises(SystemExit) as exit_info:
+        tyro.cli(train_flow, args=["--help"])
+    assert exit_info.value.code == 0
+    with pytest.raises(ConfigError, match="coupling must be one of"):
+        TrainFlowConfig(coupling="sinkhorn")
+    with pytest.raises(ConfigError, match="steps must be an integer >= 1"):
+        TrainFlowConfig(steps=0)
+
+
+def test_train_flow_reads_an_expert_dataset_folder(tmp_path):
+    """The CLI path: `data` is a folder of shards read through crowdfm.data.dataset.ExpertDataset."""
+    store_module = pytest.importorskip("crowdfm.data.store")
+    rng = np.random.default_rng(0)
+    samples = [store_module.synthetic_sample(rng, world=f"w{e % 2}", seed=e, step=t) for e in range(6) for t in range(3)]
+    store = store_module.ShardStore(tmp_path / "data", schema=store_module.make_schema())
+    store.append(store_module.stack_samples(samples))
+    result = train_flow(str(tmp_path / "data"), str(tmp_path / "out"), steps=3, batch_size=4, warmup=1, val_every=3,
+                        ckpt_every=3, progress=False, model=TINY)
+    assert len(result.history["train"]) == 3 and len(result.history["val"]) == 1
+    assert np.isfinite(result.history["val"][0][1])
+    load_model(tmp_path / "out", expected=TINY)
