@@ -209,7 +209,7 @@ class CEMPlanner:
         coeffs = torch.cat([c for c, _, _ in out.pool])  # (iterations * E, 2, n+1)
         J = torch.cat([j for _, j, _ in out.pool])
         residuals = torch.cat([r for _, _, r in out.pool])
-        free = self._collision_free(coeffs, out.cost_obstacles)[0]
+        free = self.collision_free(coeffs, out.cost_obstacles)[0]
         idx = torch.nonzero(free).flatten()
         idx = idx[torch.argsort(J[idx], stable=True)]
         positions = self.basis.positions_torch(coeffs[idx])  # (F, N, 2)
@@ -232,7 +232,7 @@ class CEMPlanner:
         cost_obs = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
         cost_obstacles = (cost_obs.predict(self._times)[None], cost_obs.mask[None], cost_obs.radii)
         init = torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
-        ref_end = self._reference_end(obs)  # (2,)
+        ref_end = self.reference_end(obs)  # (2,)
         reference = torch.stack([torch.zeros(2), ref_end])  # (2, 2) the reference line
         t = time.perf_counter()
         timings["obstacles"] += (t - t_start) * 1e3
@@ -249,7 +249,7 @@ class CEMPlanner:
                                                              proj_obs.radii)
             t2 = time.perf_counter()
             timings["projection"] += (t2 - t) * 1e3
-            J_all = self._score(projected, residual, reference, cost_obstacles)  # (B,)
+            J_all = self.score(projected, residual, reference, cost_obstacles)  # (B,)
             elite = torch.argsort(J_all, stable=True)[: cfg.num_elites]
             elites, res, J = projected[elite], residual[elite], J_all[elite]
             pool.append((elites, J, res))
@@ -264,7 +264,7 @@ class CEMPlanner:
             timings["sampling"] += (time.perf_counter() - t3) * 1e3
 
         t = time.perf_counter()
-        free, clearance = self._collision_free(elites, cost_obstacles)
+        free, clearance = self.collision_free(elites, cost_obstacles)
         order = torch.argsort(J, stable=True)
         order = order[torch.argsort((~free[order]).to(torch.int8), stable=True)]  # collision-free first, then by J
         timings["scoring"] += (time.perf_counter() - t) * 1e3
@@ -272,7 +272,7 @@ class CEMPlanner:
         return _Outcome(elites[order], J[order], res[order], free[order], clearance[order], pool, cost_obstacles,
                         timings)
 
-    def _reference_end(self, obs: Observation) -> torch.Tensor:
+    def reference_end(self, obs: Observation) -> torch.Tensor:
         """End of the reference line: along `heading`, desired_speed * horizon long, capped at the goal distance."""
         heading = np.asarray(obs.heading, np.float64)
         norm = np.linalg.norm(heading)
@@ -298,7 +298,7 @@ class CEMPlanner:
         """The k of `samples` (K, 2, n+1) with the lowest J before projection (residual taken as 0) against the
         projection's obstacles: PRIEST's filter by collision cost, with the progress terms added because our end
         point is free (by collision alone, samples that stop short would win)."""
-        J = self._score(samples, torch.zeros(len(samples)), reference, obstacles)
+        J = self.score(samples, torch.zeros(len(samples)), reference, obstacles)
         return samples[torch.argsort(J, stable=True)[:k]]
 
     def _initial_samples(self, init, reference, warm: np.ndarray | None, obstacles) -> torch.Tensor:
@@ -322,7 +322,7 @@ class CEMPlanner:
             samples = torch.cat([around, samples])
         return samples
 
-    def _score(self, coeffs, residual, reference, cost_obstacles) -> torch.Tensor:
+    def score(self, coeffs, residual, reference, cost_obstacles) -> torch.Tensor:
         """J (E,) of projected candidates coeffs (E, 2, n+1)."""
         cfg = self.config
         positions = self.basis.positions_torch(coeffs)  # (E, N, 2)
@@ -334,7 +334,7 @@ class CEMPlanner:
                 + cfg.w_goal * costs.goal_cost(positions, reference[-1])
                 + cfg.w_collision * costs.collision_cost(positions, xy, mask, radii, cfg.projection.robot_radius))
 
-    def _collision_free(self, coeffs, cost_obstacles) -> tuple[torch.Tensor, torch.Tensor]:
+    def collision_free(self, coeffs, cost_obstacles) -> tuple[torch.Tensor, torch.Tensor]:
         """(free (E,) bool, clearance (E,) m) against every obstacle over the whole horizon."""
         xy, mask, radii = cost_obstacles
         clearance = costs.min_clearance(self.basis.positions_torch(coeffs), xy, mask, radii,
