@@ -224,3 +224,16 @@ def test_errors_name_the_argument():
         GuidanceConfig(scale=-1.0)
     with pytest.raises(ConfigError, match="unknown fields \\['widht'\\]"):
         FlowModelConfig.from_dict({"unet": {"widht": 3}})
+
+
+def test_closed_form_guidance_gradient_equals_autograd_for_batched_contexts():
+    inputs = {k: v.double() if v.is_floating_point() else v
+              for k, v in observation_batch([scene(), Observation.empty()]).items()}  # one scene, one empty
+    guidance = CollisionGuidance(GuidanceConfig(d_safe=0.8), inputs)
+    norm = Normalizer().double()
+    norm.xi_mean.copy_(torch.as_tensor(DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0))))
+    norm.xi_std.fill_(0.3)
+    z = torch.randn((2 * 5, 2, 11), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    closed, auto = guidance.gradient(z, norm, 5), guidance.gradient_autograd(z, norm, 5)
+    torch.testing.assert_close(closed, auto, rtol=1e-9, atol=1e-12)
+    assert closed[:5].abs().sum() > 0 and closed[5:].abs().sum() == 0  # the empty scene pushes nothing

@@ -190,7 +190,25 @@ class CollisionGuidance:
         return guidance_cost(positions, obstacles, mask, self.config.d_safe).unflatten(0, (batch, draws))
 
     def gradient(self, z: torch.Tensor, normalizer: Normalizer, num_samples: int) -> torch.Tensor:
-        """d/dz of sum L_collision(denormalise(z)) for normalised z (B * K, 2, n+1) -> (B * K, 2, n+1)."""
+        """d/dz of sum L_collision(denormalise(z)) for normalised z (B * K, 2, n+1) -> (B * K, 2, n+1).
+
+        Closed form (half the time of autograd through `cost`; `gradient_autograd` is the reference the tests
+        compare it with): dL/dp_k = -(2/N)(p_k - o_nearest(k)) where the hinge is active, else 0; then through the
+        Bernstein matrix to the coefficients and through the normaliser to z."""
+        P = self.basis.torch_matrices(z.dtype, z.device)[0]  # (N, n+1)
+        coeffs = normalizer.denormalize_xi(z)  # (B*K, 2, n+1)
+        pos = torch.einsum("nj,bdj->bnd", P, coeffs).unflatten(0, (-1, num_samples))  # (B, K, N, 2)
+        dx = pos[:, :, None, :, 0] - self.obstacles[:, None, ..., 0]  # (B, K, O, N)
+        dy = pos[:, :, None, :, 1] - self.obstacles[:, None, ..., 1]
+        d2 = (dx * dx + dy * dy).masked_fill(~self.mask[:, None, :, None], float("inf"))
+        nearest, idx = d2.min(dim=2)  # (B, K, N)
+        g = torch.stack([dx.gather(2, idx[:, :, None]).squeeze(2), dy.gather(2, idx[:, :, None]).squeeze(2)], -1)
+        weight = (nearest < self.config.d_safe**2).to(z.dtype) * (-2.0 / P.shape[0])  # (B, K, N)
+        grad_c = torch.einsum("nj,bnd->bdj", P, (g * weight[..., None]).flatten(0, 1))  # (B*K, 2, n+1)
+        return grad_c * normalizer.xi_std
+
+    def gradient_autograd(self, z: torch.Tensor, normalizer: Normalizer, num_samples: int) -> torch.Tensor:
+        """The same gradient by autograd through `cost` (the reference for `gradient`)."""
         with torch.enable_grad():
             z = z.detach().requires_grad_(True)
             coeffs = normalizer.denormalize_xi(z).unflatten(0, (-1, num_samples))  # (B, K, 2, n+1)

@@ -89,9 +89,16 @@ class CrowdFMPlanner:
         self.selector = CEMPlanner(self.config.cost)  # its J and collision test are "the cost function"
         self.projection = self.selector.projection
         self.scorer = None
-        if self.config.selector == "scorer":  # the scorer's training and checkpoints are not written yet
-            raise CheckpointError("selector 'scorer' needs trained scorer weights, which crowdfm does not ship yet; "
-                                  "use selector=cost (planner crowdfm-cost)")
+        if self.config.selector == "scorer":
+            from crowdfm.models.scorer_checkpoint import load_scorer  # imported here: only this block needs it
+
+            scorer_dir = Path(self.config.scorer_checkpoint) if self.config.scorer_checkpoint else SHIPPED_SCORER
+            if not (scorer_dir / "model.safetensors").exists():
+                raise CheckpointError(
+                    f"selector 'scorer': no scorer weights in {scorer_dir}; train them with `crowdfm train-scorer`"
+                    + ("" if self.config.scorer_checkpoint else " (the package ships none yet)")
+                    + ", or use selector=cost (planner crowdfm-cost)")
+            self.scorer = load_scorer(scorer_dir)
         self.generator = torch.Generator()
         self.reset()
 

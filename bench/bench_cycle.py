@@ -1,0 +1,142 @@
+"""One full planning cycle of the Crowd-FM planners on real simulator observations, stage by stage.
+
+    python bench/bench_cycle.py [--world plaza] [--cycles 300] [--threads 2 1] [--checkpoint DIR]
+
+Each planner (crowdfm, cfm, cfm-noguide, crowdfm-cost; K = 64 by default) drives the robot itself in the world,
+through the runner's own episode loop (`crowdfm.eval.runner.simulate_episode`), for `--cycles` planning cycles
+(episodes of seed S, S+1, ... capped at that many cycles of time limit). A thin wrapper around the planner
+records each cycle's `Plan.timings` (encode / flow / projection / selection / total, the planner's own clocks)
+and its process CPU time, so two numbers can be compared:
+    stage medians and the planner's `total`, versus
+    `plan_ms_median` as the runner defines it (`eval.metrics.plan_ms_median`: the median of the trace's
+    `plan_ms`, the runner's wall time of each `planner.plan()` call), pooled over the episodes.
+They agree when the planner's clocks cover its whole `plan()` call. Every planner meets the same episodes.
+The first `--warmup` cycles of each planner (model load, allocator warm-up) are left out of the stage medians;
+the runner's number keeps them, as the runner does (a median barely moves).
+
+Prints a table of medians (ms) with ratios to `crowdfm` at the first thread count and of 1 thread to 2, and
+writes bench/results/bench_cycle.json with the machine (`platform`, `os.cpu_count()`, load average).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from crowdfm.eval.runner import simulate_episode
+from crowdfm.observation import Observation
+from crowdfm.paths import WEIGHTS_DIR
+from crowdfm.planning.base import Plan, make_planner
+from crowdfm.planning.crowdfm_planner import CrowdFMConfig
+from crowdfm.sim.scenario import load_scenario
+from crowdfm.sim.world import World, WorldConfig
+
+PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-cost")
+STAGES = ("encode", "flow", "projection", "selection", "total")
+TARGET_MS = 40.0
+ROOT = Path(__file__).resolve().parent
+
+
+class Recorder:
+    """A planner that forwards to `inner` and keeps each cycle's timings and process CPU time (ms)."""
+
+    def __init__(self, inner):
+        self.inner, self.name = inner, inner.name
+        self.timings: list[dict[str, float]] = []
+        self.cpu_ms: list[float] = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def plan(self, observation: Observation) -> Plan:
+        start = time.process_time()
+        plan = self.inner.plan(observation)
+        self.cpu_ms.append((time.process_time() - start) * 1e3)
+        self.timings.append(plan.timings)
+        return plan
+
+
+def default_checkpoint() -> str:
+    """The shipped flow weights, or the development checkpoint runs/flow_dev when none ship yet."""
+    shipped = WEIGHTS_DIR / "flow"
+    return str(shipped if (shipped / "model.safetensors").exists() else ROOT.parent / "runs" / "flow_dev")
+
+
+def run_planner(name: str, config: CrowdFMConfig, world_name: str, cycles: int, seed: int, warmup: int) -> dict:
+    """Drive `cycles` planning cycles with planner `name`; the medians of its stages and the runner's number."""
+    recorder = Recorder(make_planner(name, config=config))
+    world_config = WorldConfig()
+    world_config = replace(world_config, time_limit=cycles * world_config.control_dt)
+    world = World(load_scenario(world_name), world_config)
+    plan_ms, outcomes, episode = [], [], 0
+    while len(plan_ms) < cycles:
+        trace = simulate_episode(world, recorder, seed + episode)
+        plan_ms.extend(trace.plan_ms[: cycles - len(plan_ms)])
+        outcomes.append(trace.outcome)
+        episode += 1
+    kept = recorder.timings[warmup:cycles]
+    row = {f"{s}_ms": float(np.median([t[s] for t in kept])) for s in STAGES}
+    row.update(plan_ms_median=float(np.median(plan_ms)), plan_ms_p90=float(np.percentile(plan_ms, 90)),
+               cpu_ms=float(np.median(recorder.cpu_ms[warmup:cycles])), cycles=len(plan_ms), outcomes=outcomes)
+    row["runner_over_total"] = row["plan_ms_median"] / row["total_ms"]
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--world", default="plaza", help="world name (plaza: the package's own; cumberland_35 needs the PEDSIM files)")
+    parser.add_argument("--cycles", type=int, default=300, help="planning cycles per planner and thread count")
+    parser.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch thread counts to measure")
+    parser.add_argument("--planners", nargs="+", default=list(PLANNERS))
+    parser.add_argument("--checkpoint", default=None, help="flow checkpoint folder (default: shipped, else runs/flow_dev)")
+    parser.add_argument("--candidates", type=int, default=64, help="K, flow samples per cycle")
+    parser.add_argument("--seed", type=int, default=0, help="first episode seed")
+    parser.add_argument("--warmup", type=int, default=5, help="first cycles left out of the stage medians")
+    args = parser.parse_args()
+    checkpoint = args.checkpoint or default_checkpoint()
+    config = CrowdFMConfig(checkpoint=checkpoint, num_samples=args.candidates)
+    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+               "cpu_count": os.cpu_count(), "torch": torch.__version__, "load_average_1min": os.getloadavg()[0]}
+    print(f"machine: {machine['platform']} | {machine['processor']} | {machine['cpu_count']} CPUs | "
+          f"torch {machine['torch']} | load {machine['load_average_1min']:.1f} at start (a loaded machine gives upper bounds)")
+    print(f"world {args.world}, K = {args.candidates}, checkpoint {checkpoint}; medians over {args.cycles} cycles (ms); "
+          f"target {TARGET_MS:.0f} ms")
+    header = (f"{'planner':<13} {'thr':>3} {'encode':>7} {'flow':>7} {'proj':>7} {'select':>7} {'total':>7} "
+              f"{'runner':>7} {'p90':>7} {'cpu':>7} {'run/tot':>7} {'/first':>7} {'/thr0':>6}")
+    print(header)
+    print("-" * len(header), flush=True)
+    rows = []
+    out = ROOT / "results" / "bench_cycle.json"
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for name in args.planners:
+            r = {"planner": name, "threads": threads, **run_planner(name, config, args.world, args.cycles, args.seed, args.warmup)}
+            r["total_over_first"] = r["total_ms"] / (rows[0] if rows else r)["total_ms"]
+            same = [q for q in rows if q["planner"] == name and q["threads"] == args.threads[0]] or [r]
+            r["total_over_first_threads"] = r["total_ms"] / same[0]["total_ms"]
+            rows.append(r)
+            print(f"{name:<13} {threads:>3} {r['encode_ms']:>7.1f} {r['flow_ms']:>7.1f} {r['projection_ms']:>7.1f} "
+                  f"{r['selection_ms']:>7.1f} {r['total_ms']:>7.1f} {r['plan_ms_median']:>7.1f} {r['plan_ms_p90']:>7.1f} "
+                  f"{r['cpu_ms']:>7.1f} {r['runner_over_total']:>7.3f} {r['total_over_first']:>7.2f} "
+                  f"{r['total_over_first_threads']:>6.2f}", flush=True)
+            machine["load_average_1min_end"] = os.getloadavg()[0]
+            out.parent.mkdir(parents=True, exist_ok=True)  # rewritten after every row: a killed run keeps its rows
+            out.write_text(json.dumps({"machine": machine, "world": args.world, "cycles": args.cycles,
+                                       "candidates": args.candidates, "checkpoint": checkpoint, "target_ms": TARGET_MS,
+                                       "rows": rows}, indent=1) + "\n")
+    print("total: the planner's own clock; runner: plan_ms_median as the runner computes it (wall time of plan()); "
+          "cpu: process CPU time per plan() (all threads); run/tot: runner over total; /first: total over the first "
+          f"row; /thr0: over the same planner at {args.threads[0]} thread(s)")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,219 @@
+"""Human-likeness (HLP, paper IV) of trajectory selectors on real human walking (`crowdfm hlp`).
+
+    hlp(human=("biwi_eth.txt", ...), out="runs/hlp", flow="runs/flow", leave_one_out=True)
+
+HLP(P_c, P_h) = mean over the N sample times of ||P_c(t) - P_h(t)||_2 (metres, open loop, ego frame) between
+a chosen trajectory P_c and what the person did, P_h; lower is more human-like. Per scene (recording
+location, `crowdfm.data.human.scene_name`) we report the mean over its samples of:
+
+    scorer             the learned scorer's choice
+    cost               the cost function's choice: the `cem` expert's J (as `crowdfm-cost` selects)
+    constant_velocity  the person's current velocity extrapolated over the horizon (no candidates)
+    best_of_k          the candidate closest to the person: the floor any selector of these candidates reaches
+
+Scorer and cost choose as the `crowdfm` planners do: collision-free candidates first (against every point and
+pedestrian predicted at constant velocity, robot radius and tolerance of the default `CEMConfig`), then by
+score. The cost function is the planner's, unchanged: its reference line is `CEMConfig.desired_speed` (1 m/s)
+times the horizon long, so it favours robot-speed candidates even for faster people; the scorer learns the
+speed from the ego velocity. Every selector picks from the same cached candidate sets (`crowdfm.train.scorer`: the flow, guidance,
+and the projection at the person's speed bound), so the comparison is fair.
+
+Scorer: `--leave-one-out` trains one scorer per scene on the other scenes (in OUT/loo/SCENE, with `loo_steps`
+steps) and measures it on that scene only, never tuning on the scene reported. Otherwise `--checkpoint DIR`,
+or the shipped scorer (trained on every scene in ../shared/data/human/, so only new files are a fair test).
+
+Writes OUT/hlp.json {"scenes": {NAME: {"samples": n, "scorer": m, "cost": m, "constant_velocity": m,
+"best_of_k": m}}, "settings": {...}} and the grouped bar chart OUT/hlp.png. Cite Pellegrini et al. (ICCV 2009,
+ETH) and Lerner et al. (2007, UCY) with any result on these data.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from crowdfm.errors import CheckpointError, ConfigError
+from crowdfm.models.checkpoint import WEIGHTS_FILE, atomic_write
+from crowdfm.models.scorer import Scorer, ScorerConfig
+from crowdfm.models.scorer_checkpoint import load_scorer
+from crowdfm.paths import WEIGHTS_DIR
+from crowdfm.planning.cem import CEMConfig, CEMPlanner
+from crowdfm.planning.obstacles import build_obstacles
+from crowdfm.train.scorer import (
+    CandidateConfig, CandidateSet, TrainScorerConfig, fit_scorer, load_candidates, load_flow, split_by_person,
+)
+from crowdfm.trajectory import DEFAULT_BASIS
+
+SELECTORS = ("scorer", "cost", "constant_velocity", "best_of_k")
+"""the columns of a scene's row, in the bar chart's order"""
+
+
+def hlp_distance(paths: np.ndarray, future: np.ndarray) -> np.ndarray:
+    """HLP of paths (..., N, 2) against the human future (..., N, 2) (broadcast) -> (...) metres."""
+    return np.linalg.norm(paths - future, axis=-1).mean(axis=-1)
+
+
+def choose(rank: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """The planners' rule: the lowest rank among the collision-free candidates, or among all when none is.
+    rank (S, K) (lower is better), free (S, K) bool -> (S,) index; ties go to the first index."""
+    return np.where(free.any(axis=1), np.where(free, rank, np.inf).argmin(axis=1), rank.argmin(axis=1))
+
+
+def cost_and_free(cands: CandidateSet, cem: CEMPlanner) -> tuple[np.ndarray, np.ndarray]:
+    """The cost function J (S, K) of every candidate and whether it is collision-free (S, K), as in
+    `crowdfm.planning.crowdfm_planner`: every point and pedestrian of the observation, reference line to the
+    subgoal direction."""
+    pcfg = cem.config.projection
+    times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
+    J, free = np.zeros(cands.residual.shape), np.zeros(cands.residual.shape, bool)
+    for i in range(len(cands)):
+        obs = cands.observation_at(i).sanitized()
+        obstacles = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
+        cost_obstacles = (obstacles.predict(times)[None], obstacles.mask[None], obstacles.radii)
+        reference = torch.stack([torch.zeros(2), cem.reference_end(obs)])
+        xi = torch.as_tensor(cands.candidates[i])
+        J[i] = cem.score(xi, torch.as_tensor(cands.residual[i]), reference, cost_obstacles).numpy()
+        free[i] = cem.collision_free(xi, cost_obstacles)[0].numpy()
+    return J, free
+
+
+@torch.no_grad()
+def scorer_logits(scorer: Scorer, cands: CandidateSet, batch_size: int = 128) -> np.ndarray:
+    """Logits (S, K) of the scorer on every sample's candidates."""
+    scorer.eval()
+    out = []
+    for start in range(0, len(cands), batch_size):
+        idx = np.arange(start, min(len(cands), start + batch_size))
+        out.append(scorer(cands.inputs(idx), torch.as_tensor(cands.candidates[idx])).numpy())
+    return np.concatenate(out)
+
+
+def scene_hlp(cands: CandidateSet, scorer: Scorer, cem: CEMPlanner) -> dict:
+    """One scene's row: samples and the mean HLP of each selector (see the module docstring)."""
+    dist = np.concatenate([hlp_distance(DEFAULT_BASIS.positions(cands.candidates[i:i + 256]), cands.future[i:i + 256, None])
+                           for i in range(0, len(cands), 256)])  # (S, K), in slices: paths are (S, K, N, 2)
+    J, free = cost_and_free(cands, cem)
+    picks = {"scorer": choose(-scorer_logits(scorer, cands), free), "cost": choose(J, free)}
+    rows = np.arange(len(cands))
+    constant = cands.observation["velocity"][:, None, :] * DEFAULT_BASIS.times[:, None]  # (S, N, 2)
+    return {
+        "samples": len(cands),
+        "scorer": float(dist[rows, picks["scorer"]].mean()),
+        "cost": float(dist[rows, picks["cost"]].mean()),
+        "constant_velocity": float(hlp_distance(constant, cands.future).mean()),
+        "best_of_k": float(dist.min(axis=1).mean()),
+    }
+
+
+def hlp(
+    human: tuple[str, ...],
+    out: str,
+    checkpoint: str | None = None,
+    flow: str | None = None,
+    cache: str | None = None,
+    leave_one_out: bool = False,
+    loo_steps: int = 1000,
+    batch_size: int = 32,
+    lr: float = 3e-4,
+    lam: float = 0.1,
+    num_candidates: int = 64,
+    stride: int = 5,
+    min_speed: float = 0.2,
+    speed_margin: float = 1.2,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    progress: bool = True,
+    model: ScorerConfig = ScorerConfig(),
+) -> dict:
+    """Human-likeness (HLP) of the scorer, the cost function, constant velocity and the best of K, per scene.
+
+    Args:
+        human: ETH/UCY trajectory files (tab-separated frame, id, x, y).
+        out: output folder (hlp.json, hlp.png; cache/ and loo/ unless told otherwise).
+        checkpoint: scorer checkpoint folder (default: the shipped scorer); not with --leave-one-out.
+        flow: flow checkpoint folder that makes the candidates (default: the shipped one).
+        cache: candidate cache folder (default: OUT/cache), shared with train-scorer when pointed at its cache.
+        leave_one_out: per scene, train a scorer on the other scenes and measure it on this one.
+        loo_steps: training steps of each leave-one-out scorer.
+        batch_size: leave-one-out training batch size.
+        lr: leave-one-out peak learning rate.
+        lam: leave-one-out weight of the optimizer cost in the loss.
+        num_candidates: K, candidates per sample.
+        stride: keep every stride-th frame step of each file.
+        min_speed: leave out people slower than this over the horizon (m/s).
+        speed_margin: the projection's speed bound is max(1.0, speed_margin * the person's speed).
+        val_fraction: leave-one-out: fraction of the training scenes' people held out for validation.
+        seed: seed of the candidates' noise and of the leave-one-out training.
+        progress: show progress bars.
+        model: leave-one-out scorer architecture.
+    """
+    if leave_one_out and checkpoint is not None:
+        raise ConfigError("pass either --checkpoint or --leave-one-out, not both")
+    out_dir = Path(out)
+    flow_model, fingerprint = load_flow(flow)
+    candidates = CandidateConfig(num_candidates=num_candidates, stride=stride, min_speed=min_speed,
+                                 speed_margin=speed_margin, seed=seed)
+    cands = load_candidates(tuple(human), flow_model, fingerprint, candidates, cache or out_dir / "cache", progress)
+    scenes = list(dict.fromkeys(cands.scene.tolist()))  # in file order
+    cem = CEMPlanner(CEMConfig())
+    table = {}
+    if leave_one_out:
+        if len(scenes) < 2:
+            raise ConfigError(f"leave-one-out needs files of at least two scenes, got only {scenes}")
+        config = TrainScorerConfig(steps=loo_steps, batch_size=batch_size, lr=lr, lam=lam, progress=progress, seed=seed,
+                                   val_every=max(1, loo_steps // 4), ckpt_every=max(1, loo_steps // 2),
+                                   model=copy.deepcopy(model))
+        for scene in scenes:
+            held_out = cands.scene == scene
+            train, val = split_by_person(cands.subset(~held_out), val_fraction)
+            meta = {"flow": fingerprint, "scenes": sorted(set(train.scene.tolist())), "held_out": scene}
+            scorer = fit_scorer(train, val, out_dir / "loo" / scene, config, flow_model, meta=meta).scorer
+            table[scene] = scene_hlp(cands.subset(held_out), scorer, cem)
+    else:
+        directory = Path(checkpoint) if checkpoint else WEIGHTS_DIR / "scorer"
+        if not (directory / WEIGHTS_FILE).exists():
+            raise CheckpointError(f"no scorer weights in {directory}" +
+                                  ("" if checkpoint else " (the package ships none yet)") +
+                                  "; train one with `crowdfm train-scorer`, or use --leave-one-out")
+        scorer = load_scorer(directory)
+        for scene in scenes:
+            table[scene] = scene_hlp(cands.subset(cands.scene == scene), scorer, cem)
+    result = {"scenes": table, "settings": {
+        "flow": fingerprint, "scorer": "leave-one-out" if leave_one_out else str(checkpoint or WEIGHTS_DIR / "scorer"),
+        "files": [Path(p).stem for p in human], "candidates": asdict(candidates),
+        "selection": "collision-free first, then by score (as the crowdfm planners)"}}
+    atomic_write(out_dir / "hlp.json", lambda p: p.write_text(json.dumps(result, indent=2) + "\n"))
+    plot_hlp(table, out_dir / "hlp.png")
+    return result
+
+
+def plot_hlp(table: dict, path: Path) -> None:
+    """The paper's grouped bar chart: per scene, the HLP of each selector (scorer blue, cost orange)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"scorer": "tab:blue", "cost": "tab:orange", "constant_velocity": "tab:gray", "best_of_k": "white"}
+    labels = {"scorer": "learned scorer", "cost": "cost function", "constant_velocity": "constant velocity",
+              "best_of_k": "best of K (floor)"}
+    scenes = list(table)
+    x = np.arange(len(scenes))
+    width = 0.8 / len(SELECTORS)
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(scenes) + 2), 4))
+    for j, name in enumerate(SELECTORS):
+        values = [table[s][name] for s in scenes]
+        bars = ax.bar(x + (j - (len(SELECTORS) - 1) / 2) * width, values, width, color=colors[name],
+                      edgecolor="black", hatch="//" if name == "best_of_k" else None, label=labels[name])
+        ax.bar_label(bars, fmt="%.2f", fontsize=7)
+    ax.set_xticks(x, [f"{s}\n(n={table[s]['samples']})" for s in scenes])
+    ax.set(ylabel="HLP (m), lower is more human-like", title="human-likeness on ETH/UCY")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
+    plt.close(fig)

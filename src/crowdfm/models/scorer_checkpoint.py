@@ -1,0 +1,88 @@
+"""Scorer checkpoints: a folder with `model.safetensors` (weights, normaliser statistics included) and
+`config.json` (the `ScorerConfig`, plus free-form provenance such as the flow checkpoint and the scenes it
+was trained on). Files are written atomically, and loading checks the config field by field and every
+tensor's name and shape, with the helpers of `crowdfm.models.checkpoint` (the flow model's checkpoints).
+
+    save_scorer(scorer, "runs/scorer", meta={"scenes": ["eth", "zara"]})
+    scorer = load_scorer("runs/scorer")                        # builds the scorer from config.json
+    load_scorer("runs/scorer", expected=ScorerConfig())         # also checks the saved config
+    load_scorer_meta("runs/scorer")                             # {"scenes": [...]}
+
+A mismatch raises `CheckpointError` naming the config field or tensor and both values; a flow checkpoint
+passed by mistake is refused by its `format`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from crowdfm.errors import CheckpointError, ConfigError
+from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, check_config, load_state
+from crowdfm.models.scorer import Scorer, ScorerConfig
+
+FORMAT = "crowdfm.scorer/1"
+"""identifies the checkpoint kind and layout version inside config.json"""
+
+
+def save_scorer(scorer: Scorer, directory: str | os.PathLike, meta: dict | None = None) -> Path:
+    """Write `model.safetensors` and `config.json` (config and the JSON-serialisable `meta`) into `directory`."""
+    directory = Path(directory)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in scorer.state_dict().items()}
+    config = {"format": FORMAT, "config": asdict(scorer.config), "meta": meta or {}}
+    text = json.dumps(config, indent=2) + "\n"  # fails here, before any file is touched, if meta is not JSON
+    atomic_write(directory / WEIGHTS_FILE, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT}))
+    atomic_write(directory / CONFIG_FILE, lambda p: p.write_text(text))
+    return directory
+
+
+def _read(directory: str | os.PathLike) -> dict:
+    """The parsed config.json of a scorer checkpoint (format checked)."""
+    path = Path(directory) / CONFIG_FILE
+    try:
+        saved = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"no {CONFIG_FILE} in scorer checkpoint folder {Path(directory)}") from None
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(saved, dict) or saved.get("format") != FORMAT:
+        found = saved.get("format") if isinstance(saved, dict) else type(saved).__name__
+        raise CheckpointError(f"{path}: format must be {FORMAT!r}, got {found!r}")
+    return saved
+
+
+def load_scorer_config(directory: str | os.PathLike) -> ScorerConfig:
+    """The `ScorerConfig` stored in `directory/config.json`."""
+    saved = _read(directory)
+    try:
+        return ScorerConfig(**saved["config"])
+    except (ConfigError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{Path(directory) / CONFIG_FILE}: bad scorer config: {e}") from None
+
+
+def load_scorer_meta(directory: str | os.PathLike) -> dict:
+    """The provenance dict saved beside the scorer (empty when none was given)."""
+    return _read(directory).get("meta", {})
+
+
+def load_scorer(directory: str | os.PathLike, expected: ScorerConfig | None = None) -> Scorer:
+    """Build the scorer from `directory` and load its weights (in eval mode). With `expected`, the saved
+    config must equal it field by field."""
+    config = load_scorer_config(directory)
+    if expected is not None:
+        check_config(expected, config)
+    scorer = Scorer(config)
+    path = Path(directory) / WEIGHTS_FILE
+    try:
+        tensors = load_file(str(path))
+    except FileNotFoundError:
+        raise CheckpointError(f"no {WEIGHTS_FILE} in scorer checkpoint folder {Path(directory)}") from None
+    except SafetensorError as e:
+        raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
+    load_state(scorer, tensors, source=str(path))
+    return scorer.eval()

@@ -1,0 +1,573 @@
+"""Train the learned scorer on real human walking (`crowdfm train-scorer`, paper III-D.2).
+
+    train_scorer(human=("biwi_eth.txt", ...), out="runs/scorer", flow="runs/flow")     # CLI entry point
+    cands = load_candidates(files, flow_model, CandidateConfig(), "runs/scorer/cache")  # the cached candidates
+    fit_scorer(train_set, val_set, "runs/scorer", TrainScorerConfig(...), flow_model)   # the loop itself
+
+Candidates. Every ETH/UCY sample (`crowdfm.data.human`, every `stride`-th frame step, people slower than
+`min_speed` over the horizon left out) gets K candidates made exactly as the `crowdfm` planner makes them:
+the frozen flow model encodes the person's observation, draws K trajectories with collision guidance, and
+the PRIEST projection refines them (which also gives each one's residual, the "optimizer cost"). They are
+generated once and cached under `cache/<file>-<key>/` in chunks of `CHUNK` samples (npz, each written
+atomically, so a killed run resumes at the last finished chunk); the key hashes the flow checkpoint's files,
+the human file's bytes and every candidate setting, so a new flow or setting never reuses stale candidates.
+Each sample's noise comes from its own generator seeded by (seed, file, sample index): the candidates do
+not depend on chunking or on which other files are loaded.
+
+Human speed. People walk faster (~1.3 m/s, up to ~2.5 m/s in ETH) than the robot's v_max = 1.0 m/s. The
+flow was trained on robot-speed data and is used as it is; only the projection's speed bound is raised per
+sample to v_max = max(min_v_max, speed_margin * speed), speed being the person's mean speed over the
+horizon, so that a human-speed candidate is not pulled back to robot speed. Everything else (guidance,
+obstacle radii, a_max) is the robot's. The comparison between selectors is fair because every selector
+(scorer, cost function, and the best-of-K floor) picks from the very same cached candidate sets; how
+reachable the human paths are with this flow shows in the best-of-K floor that `crowdfm hlp` reports.
+
+Training. Label = the candidate closest to the human future (mean distance over the N sample times);
+loss = cross-entropy + lam * softmax-weighted residual (`crowdfm.models.scorer.scorer_loss`). Validation
+holds out whole people (a hash of file and pedestrian id), so the overlapping windows of one walk never sit on
+both sides. The scorer's context encoder and normaliser start from the flow model's (the paper borrows them)
+and are fine-tuned. AdamW, warm-up then cosine decay. Every `ckpt_every` steps `out` receives the scorer
+(`model.safetensors`, `config.json`, see `crowdfm.models.scorer_checkpoint`), `training_state.pt` (resume bit
+for bit), `history.json` and `curves.png`.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import itertools
+import json
+import math
+import os
+import zlib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from crowdfm.data.human import HumanConfig, human_samples, scene_name
+from crowdfm.errors import CheckpointError, ConfigError, DataError
+from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, check_config, load_model
+from crowdfm.models.checkpoint import load_training_state, save_training_state
+from crowdfm.models.flow import CollisionGuidance, FlowModel, GuidanceConfig, sample
+from crowdfm.models.inputs import inputs_from_dict, observation_batch
+from crowdfm.models.scorer import Scorer, ScorerConfig, closest_candidate, scorer_loss
+from crowdfm.models.scorer_checkpoint import save_scorer
+from crowdfm.observation import Observation
+from crowdfm.paths import WEIGHTS_DIR
+from crowdfm.planning.obstacles import build_obstacles
+from crowdfm.planning.projection import Projection, ProjectionConfig
+from crowdfm.trajectory import DEFAULT_BASIS
+
+CHUNK = 128
+"""samples per cache file"""
+CACHE_VERSION = 1
+"""bumped when the cache layout or the generation procedure changes"""
+HUMAN = HumanConfig()
+"""how human samples are made (the data module's defaults)"""
+OBS_KEYS = tuple(f.name for f in fields(Observation))
+_ROW_KEYS = ("future", "speed", "v_max", "candidates", "residual", "ped_id", "frame", "source", "scene")
+
+
+# ---------------------------------------------------------------------------------------------- candidates
+@dataclass(frozen=True)
+class CandidateConfig:
+    """How the K candidates of a human sample are made (the same candidates for every selector)."""
+
+    num_candidates: int = 64
+    """K, trajectories drawn per sample"""
+    flow_steps: int = 5
+    """Euler steps of the flow ODE (the planner's default)"""
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    """collision guidance of the sampler (the planner's default)"""
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    """the projection; its v_max is replaced per sample (see `v_max`)"""
+    min_v_max: float = 1.0
+    """lowest speed bound of the projection, m/s (the robot's v_max)"""
+    speed_margin: float = 1.2
+    """the projection's speed bound is speed_margin times the person's mean speed over the horizon"""
+    stride: int = 5
+    """keep every stride-th frame step of each file (consecutive samples overlap by 12 of 13 future frames)"""
+    min_speed: float = 0.2
+    """leave out samples whose mean speed over the horizon is below this, m/s (people standing)"""
+    seed: int = 0
+    """seed of the flow's noise (per sample: seed, file, sample index)"""
+
+    def __post_init__(self):
+        for name in ("num_candidates", "flow_steps", "stride"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(f"CandidateConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("min_v_max", "speed_margin"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"CandidateConfig.{name} must be a positive finite number, got {v!r}")
+        if not (math.isfinite(self.min_speed) and self.min_speed >= 0):
+            raise ConfigError(f"CandidateConfig.min_speed must be a finite number >= 0, got {self.min_speed!r}")
+        if not isinstance(self.seed, int):
+            raise ConfigError(f"CandidateConfig.seed must be an integer, got {self.seed!r}")
+
+    def v_max(self, speed: float) -> float:
+        """The projection's speed bound for a person whose mean speed over the horizon is `speed` (m/s)."""
+        return max(self.min_v_max, self.speed_margin * float(speed))
+
+
+@dataclass
+class CandidateSet:
+    """S human samples with their K refined candidates: everything the selectors and the HLP need."""
+
+    observation: dict[str, np.ndarray]
+    """the `Observation` fields stacked over samples: points (S, N_pts, 2), points_mask (S, N_pts), ..."""
+    future: np.ndarray
+    """(S, N, 2) float32 what the person did at the basis times, ego frame"""
+    speed: np.ndarray
+    """(S,) the person's mean speed over the horizon, m/s"""
+    v_max: np.ndarray
+    """(S,) the projection's speed bound used for the sample, m/s"""
+    candidates: np.ndarray
+    """(S, K, 2, n+1) float32 refined candidates, ego frame, metres"""
+    residual: np.ndarray
+    """(S, K) float32 projection residuals (the optimizer cost)"""
+    ped_id: np.ndarray
+    """(S,) pedestrian id in its file"""
+    frame: np.ndarray
+    """(S,) frame of the sample's present"""
+    source: np.ndarray
+    """(S,) str file stem"""
+    scene: np.ndarray
+    """(S,) str recording location (`crowdfm.data.human.scene_name`)"""
+
+    def __len__(self) -> int:
+        return len(self.future)
+
+    def subset(self, idx: np.ndarray) -> "CandidateSet":
+        """The samples `idx` (indices or a boolean mask)."""
+        return CandidateSet({k: v[idx] for k, v in self.observation.items()}, **{k: getattr(self, k)[idx] for k in _ROW_KEYS})
+
+    @classmethod
+    def concat(cls, sets: list["CandidateSet"]) -> "CandidateSet":
+        if not sets:
+            raise DataError("no human samples to concatenate")
+        obs = {k: np.concatenate([s.observation[k] for s in sets]) for k in OBS_KEYS}
+        return cls(obs, **{k: np.concatenate([getattr(s, k) for s in sets]) for k in _ROW_KEYS})
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Flat dict for npz storage (observation fields prefixed `obs_`)."""
+        return {**{f"obs_{k}": v for k, v in self.observation.items()}, **{k: getattr(self, k) for k in _ROW_KEYS}}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "CandidateSet":
+        return cls({k: arrays[f"obs_{k}"] for k in OBS_KEYS}, **{k: arrays[k] for k in _ROW_KEYS})
+
+    def inputs(self, idx: np.ndarray | slice = slice(None)) -> dict[str, torch.Tensor]:
+        """The model input batch of the samples `idx`."""
+        return inputs_from_dict({k: v[idx] for k, v in self.observation.items()})
+
+    def observation_at(self, i: int) -> Observation:
+        return Observation.from_dict({k: v[i] for k, v in self.observation.items()})
+
+
+def flow_fingerprint(directory: str | os.PathLike) -> str:
+    """A short hash of a flow checkpoint's weights and config (keys the candidate cache)."""
+    digest = hashlib.sha256()
+    for name in (WEIGHTS_FILE, CONFIG_FILE):
+        digest.update((Path(directory) / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def load_flow(flow: str | None) -> tuple[FlowModel, str]:
+    """The frozen flow model (eval mode) of folder `flow` (None: the shipped one) and its fingerprint."""
+    directory = Path(flow) if flow else WEIGHTS_DIR / "flow"
+    if not (directory / WEIGHTS_FILE).exists():
+        raise CheckpointError(f"no flow weights in {directory}" + ("" if flow else " (the package ships none yet); pass --flow DIR"))
+    model = load_model(directory).eval().requires_grad_(False)
+    return model, flow_fingerprint(directory)
+
+
+def _cache_key(path: Path, fingerprint: str, config: CandidateConfig) -> str:
+    human = {f.name: getattr(HUMAN, f.name) for f in fields(HUMAN) if f.name != "basis"}
+    basis = {"order": HUMAN.basis.order, "horizon": HUMAN.basis.horizon, "num_samples": HUMAN.basis.num_samples}
+    spec = {"version": CACHE_VERSION, "flow": fingerprint, "file": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "candidates": asdict(config), "human": human, "basis": basis}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@torch.no_grad()
+def _candidates_of(flow: FlowModel, obs: Observation, speed: float, config: CandidateConfig,
+                   generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """One sample's refined candidates (K, 2, n+1), residuals (K,) and the speed bound used."""
+    obs = obs.sanitized()
+    inputs = observation_batch([obs])
+    guidance = CollisionGuidance(config.guidance, inputs) if config.guidance.scale > 0 else None
+    xi = sample(flow, flow.encode(inputs), config.num_candidates, steps=config.flow_steps, generator=generator,
+                guidance=guidance)[0]  # (K, 2, n+1)
+    v_max = config.v_max(speed)
+    pcfg = replace(config.projection, v_max=v_max)
+    obstacles = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic, pcfg.point_radius, pcfg.ped_radius)
+    init = torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
+    xi, residual, _ = Projection(pcfg).project(xi, init, obstacles.states, obstacles.mask, obstacles.radii)
+    return xi.numpy(), residual.numpy(), v_max
+
+
+def _sample_generator(config: CandidateConfig, stem: str, index: int) -> torch.Generator:
+    seed = np.random.SeedSequence([config.seed, zlib.crc32(stem.encode()), index]).generate_state(2, np.uint32)
+    return torch.Generator().manual_seed(int(seed[0]) << 32 | int(seed[1]))
+
+
+def _chunk(flow: FlowModel, samples: list, first: int, stem: str, config: CandidateConfig) -> CandidateSet:
+    """CandidateSet of consecutive human samples whose first has index `first` in its file."""
+    made = [_candidates_of(flow, s.observation, s.speed, config, _sample_generator(config, stem, first + i))
+            for i, s in enumerate(samples)]
+    return CandidateSet(
+        observation={k: np.stack([getattr(s.observation, k) for s in samples]) for k in OBS_KEYS},
+        future=np.stack([s.future for s in samples]).astype(np.float32),
+        speed=np.array([s.speed for s in samples], np.float32),
+        v_max=np.array([m[2] for m in made], np.float32),
+        candidates=np.stack([m[0] for m in made]).astype(np.float32),
+        residual=np.stack([m[1] for m in made]).astype(np.float32),
+        ped_id=np.array([s.ped_id for s in samples], np.int64),
+        frame=np.array([s.frame for s in samples], np.int64),
+        source=np.array([s.source for s in samples]),
+        scene=np.array([s.scene for s in samples]),
+    )
+
+
+def generate_candidates(path: str | os.PathLike, flow: FlowModel, fingerprint: str, config: CandidateConfig,
+                        cache: str | os.PathLike, progress: bool = True) -> CandidateSet | None:
+    """The candidates of one human file, generated into the cache (or resumed, or read back); None when the
+    file has no sample at this stride and minimum speed."""
+    path = Path(path)
+    folder = Path(cache) / f"{path.stem}-{_cache_key(path, fingerprint, config)}"
+    done = folder / "complete.json"
+    if not done.exists():
+        total = sum(1 for _ in human_samples(path, config.stride, config.min_speed, replace(HUMAN, scan=False)))
+        chunks = 0
+        while (folder / f"chunk_{chunks:05d}.npz").exists():
+            chunks += 1
+        # the samples of finished chunks are skipped (they still pay their LiDAR scan, ~1 ms each)
+        samples = itertools.islice(human_samples(path, config.stride, config.min_speed, HUMAN), chunks * CHUNK, None)
+        bar = tqdm(total=total, initial=min(total, chunks * CHUNK), disable=not progress, dynamic_ncols=True,
+                   desc=f"candidates {path.stem}")
+        for c in itertools.count(chunks):
+            batch = list(itertools.islice(samples, CHUNK))
+            if not batch:
+                break
+            arrays = _chunk(flow, batch, c * CHUNK, path.stem, config).arrays()
+            atomic_write(folder / f"chunk_{c:05d}.npz", lambda p: _savez(p, arrays))
+            bar.update(len(batch))
+        bar.close()
+        atomic_write(done, lambda p: p.write_text(json.dumps({"samples": total, "file": str(path)}) + "\n"))
+    total = json.loads(done.read_text())["samples"]
+    parts = []
+    for i in range(math.ceil(total / CHUNK)):
+        chunk = folder / f"chunk_{i:05d}.npz"
+        try:
+            with np.load(chunk) as arrays:
+                parts.append(CandidateSet.from_arrays(arrays))
+        except (OSError, ValueError, KeyError) as e:
+            raise DataError(f"{chunk}: unreadable candidate cache chunk ({e}); delete {folder} to regenerate it") from None
+    return CandidateSet.concat(parts) if parts else None
+
+
+def _savez(path: Path, arrays: dict) -> None:
+    with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to the temporary name
+        np.savez(f, **arrays)
+
+
+def load_candidates(human: tuple[str, ...], flow: FlowModel, fingerprint: str, config: CandidateConfig,
+                    cache: str | os.PathLike, progress: bool = True) -> CandidateSet:
+    """The candidates of every file in `human`, in order (files without samples are left out)."""
+    if not human:
+        raise ConfigError("human must name at least one ETH/UCY trajectory file")
+    sets = [s for p in human if (s := generate_candidates(p, flow, fingerprint, config, cache, progress)) is not None]
+    if not sets:
+        raise DataError(f"no human samples in {list(human)} at stride {config.stride} and min_speed {config.min_speed}")
+    return CandidateSet.concat(sets)
+
+
+def split_by_person(cands: CandidateSet, val_fraction: float) -> tuple[CandidateSet, CandidateSet | None]:
+    """(train, val): a person (file, pedestrian id) is in val when a hash of them falls below val_fraction."""
+    bucket = np.array([zlib.crc32(f"{s}:{p}".encode()) % 10000 for s, p in zip(cands.source, cands.ped_id)])
+    val = bucket < round(val_fraction * 10000)
+    return cands.subset(~val), (cands.subset(val) if val.any() else None)
+
+
+# ---------------------------------------------------------------------------------------------- training
+@dataclass
+class TrainScorerConfig:
+    """Optimisation settings of `fit_scorer`."""
+
+    steps: int = 3000
+    """total optimisation steps"""
+    batch_size: int = 32
+    """samples (each with its K candidates) per step, drawn with replacement"""
+    lr: float = 3e-4
+    """peak AdamW learning rate"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay"""
+    warmup: int = 100
+    """linear learning-rate warm-up steps before the cosine decay"""
+    grad_clip: float = 1.0
+    """clip the gradient norm to this value"""
+    lam: float = 0.1
+    """weight of the softmax-weighted optimizer cost in the loss"""
+    val_every: int = 250
+    """steps between validations"""
+    ckpt_every: int = 500
+    """steps between checkpoints"""
+    eval_batch: int = 128
+    """samples per forward pass in validation"""
+    init_from_flow: bool = True
+    """start the context encoder and normaliser from the flow model's (else: fresh, normaliser fitted)"""
+    seed: int = 0
+    """seed of the initial weights and the data order"""
+    progress: bool = True
+    """show a tqdm progress bar"""
+    model: ScorerConfig = field(default_factory=ScorerConfig)
+    """the scorer to train"""
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "val_every", "ckpt_every", "eval_batch"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.warmup, int) and self.warmup >= 0):
+            raise ConfigError(f"warmup must be an integer >= 0, got {self.warmup!r}")
+        for name in ("lr", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("weight_decay", "lam"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
+
+
+@dataclass
+class TrainScorerResult:
+    scorer: Scorer
+    """the trained scorer, in eval mode"""
+    history: dict
+    """{"train": [loss per step], "val": [{"step", "loss", "accuracy", "hlp", "best_of_k"}, ...]}"""
+    out: Path
+    """the output folder"""
+
+
+def _batch(cands: CandidateSet, idx) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """inputs, candidates (B, K, 2, n+1), residual (B, K), future (B, N, 2) of the samples idx."""
+    return (cands.inputs(idx), torch.as_tensor(cands.candidates[idx]), torch.as_tensor(cands.residual[idx]),
+            torch.as_tensor(cands.future[idx]))
+
+
+def path_distance(paths: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    """HLP of each candidate: mean over the N times of ||P_k(t) - P_h(t)||; paths (B, K, N, 2), future (B, N, 2)
+    -> (B, K) metres."""
+    return (paths - future[:, None]).norm(dim=-1).mean(dim=-1)
+
+
+@torch.no_grad()
+def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 128) -> dict:
+    """Mean loss, accuracy (the top logit is the label), HLP of the top logit and the best-of-K HLP."""
+    was_training = scorer.training
+    scorer.eval()
+    sums = {"loss": 0.0, "accuracy": 0.0, "hlp": 0.0, "best_of_k": 0.0}
+    for start in range(0, len(cands), batch_size):
+        idx = np.arange(start, min(len(cands), start + batch_size))
+        inputs, xi, residual, future = _batch(cands, idx)
+        logits = scorer(inputs, xi)  # (B, K)
+        paths = DEFAULT_BASIS.positions_torch(xi)  # (B, K, N, 2)
+        dist = path_distance(paths, future)
+        top = logits.argmax(dim=1)
+        sums["loss"] += float(scorer_loss(logits, paths, future, residual, lam)) * len(idx)
+        sums["accuracy"] += float((top == closest_candidate(paths, future)).sum())
+        sums["hlp"] += float(dist.gather(1, top[:, None]).sum())
+        sums["best_of_k"] += float(dist.min(dim=1).values.sum())
+    scorer.train(was_training)
+    return {k: v / len(cands) for k, v in sums.items()}
+
+
+def _init_scorer(config: TrainScorerConfig, train: CandidateSet, flow: FlowModel | None) -> Scorer:
+    scorer = Scorer(config.model)
+    if config.init_from_flow:
+        if flow is None:
+            raise ConfigError("init_from_flow needs the flow model; pass flow= or set init_from_flow=False")
+        check = asdict(flow.config.encoder)
+        if asdict(config.model.encoder) != check:
+            raise ConfigError(f"init_from_flow: the scorer's encoder {asdict(config.model.encoder)} differs from the "
+                              f"flow's {check}; use the flow's EncoderConfig or init_from_flow=False")
+        scorer.encoder.load_state_dict(flow.encoder.state_dict())
+        scorer.normalizer.load_state_dict(flow.normalizer.state_dict())
+    else:
+        scorer.normalizer.fit(torch.as_tensor(train.candidates).flatten(0, 1), train.inputs())
+    return scorer
+
+
+def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.PathLike, config: TrainScorerConfig,
+               flow: FlowModel | None = None, resume: bool = True, meta: dict | None = None) -> TrainScorerResult:
+    """Train on `train`, validate on `val` (None: no validation), checkpoint into `out` (meta goes into the
+    scorer's config.json)."""
+    out = Path(out)
+    if len(train) == 0:
+        raise DataError("the scorer's training split is empty")
+    with torch.random.fork_rng(devices=[]):  # seeded weights and dropout; the global RNG state is left alone
+        torch.manual_seed(config.seed)
+        scorer = _init_scorer(config, train, flow)
+        rng = np.random.default_rng(config.seed)
+        optimizer = torch.optim.AdamW(scorer.parameters(), lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, config))
+        history: dict = {"train": [], "val": []}
+        step = 0
+        state = load_training_state(out) if resume else None
+        if state is not None:
+            check_config(config.model, ScorerConfig(**state["model_config"]))
+            scorer.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            schedule.load_state_dict(state["schedule"])
+            rng.bit_generator.state = state["rng"]
+            torch.set_rng_state(state["torch_rng"])
+            history, step = state["history"], state["step"]
+
+        def checkpoint() -> None:
+            save_training_state(out, {
+                "model_config": asdict(config.model), "model": scorer.state_dict(), "optimizer": optimizer.state_dict(),
+                "schedule": schedule.state_dict(), "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                "history": history, "step": step,
+            })
+            save_scorer(scorer, out, meta)
+            atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))
+            plot_history(history, out / "curves.png")
+
+        bar = tqdm(total=config.steps, initial=step, disable=not config.progress, desc="train-scorer", dynamic_ncols=True)
+        while step < config.steps:
+            scorer.train()
+            inputs, xi, residual, future = _batch(train, rng.integers(0, len(train), config.batch_size))
+            logits = scorer(inputs, xi)
+            loss = scorer_loss(logits, DEFAULT_BASIS.positions_torch(xi), future, residual, config.lam)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(scorer.parameters(), config.grad_clip)
+            optimizer.step()
+            schedule.step()
+            step += 1
+            history["train"].append(loss.item())
+            if val is not None and (step % config.val_every == 0 or step == config.steps):
+                history["val"].append({"step": step, **evaluate(scorer, val, config.lam, config.eval_batch)})
+            if step % config.ckpt_every == 0 or step == config.steps:
+                checkpoint()
+            bar.update(1)
+            last = history["val"][-1] if history["val"] else None
+            bar.set_postfix(loss=f"{history['train'][-1]:.3f}", val_acc=f"{last['accuracy']:.2f}" if last else "-",
+                            val_hlp=f"{last['hlp']:.2f}" if last else "-")
+        bar.close()
+        if state is not None and state["step"] >= config.steps:
+            save_scorer(scorer, out, meta)  # a finished run: make sure the export is there
+    return TrainScorerResult(scorer.eval(), history, out)
+
+
+def _lr_factor(step: int, config: TrainScorerConfig) -> float:
+    if step < config.warmup:
+        return (step + 1) / config.warmup
+    progress = (step - config.warmup) / max(1, config.steps - config.warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def plot_history(history: dict, path: Path) -> None:
+    """Loss (train smoothed, val), validation accuracy and validation HLP (with the best-of-K floor), as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    train = np.asarray(history["train"])
+    steps = np.arange(1, len(train) + 1)
+    window = max(1, len(train) // 50)
+    axes[0].plot(steps, train, color="tab:blue", alpha=0.25, lw=0.8)
+    axes[0].plot(steps[window - 1:], np.convolve(train, np.ones(window) / window, mode="valid"), color="tab:blue", label="train")
+    val = history["val"]
+    if val:
+        at = [v["step"] for v in val]
+        axes[0].plot(at, [v["loss"] for v in val], "o-", color="tab:orange", label="val")
+        axes[1].plot(at, [v["accuracy"] for v in val], "o-", color="tab:orange")
+        axes[2].plot(at, [v["hlp"] for v in val], "o-", color="tab:orange", label="scorer's top choice")
+        axes[2].plot(at, [v["best_of_k"] for v in val], "--", color="black", label="best of K (floor)")
+        axes[2].legend()
+    axes[0].set(xlabel="step", ylabel="loss", title="scorer loss")
+    axes[0].legend()
+    axes[1].set(xlabel="step", ylabel="accuracy", title="val: top logit = closest candidate")
+    axes[2].set(xlabel="step", ylabel="HLP (m)", title="val: human-likeness")
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- entry point
+def train_scorer(
+    human: tuple[str, ...],
+    out: str,
+    flow: str | None = None,
+    cache: str | None = None,
+    steps: int = 3000,
+    batch_size: int = 32,
+    lr: float = 3e-4,
+    weight_decay: float = 1e-4,
+    warmup: int = 100,
+    lam: float = 0.1,
+    num_candidates: int = 64,
+    stride: int = 5,
+    min_speed: float = 0.2,
+    speed_margin: float = 1.2,
+    exclude_scene: str | None = None,
+    val_fraction: float = 0.1,
+    val_every: int = 250,
+    ckpt_every: int = 500,
+    init_from_flow: bool = True,
+    seed: int = 0,
+    resume: bool = True,
+    progress: bool = True,
+    model: ScorerConfig = ScorerConfig(),
+) -> TrainScorerResult:
+    """Train the learned scorer on human trajectories and export it to `out`.
+
+    Args:
+        human: ETH/UCY trajectory files (tab-separated frame, id, x, y).
+        out: output folder (model.safetensors, config.json, training_state.pt, history.json, curves.png).
+        flow: flow checkpoint folder that makes the candidates (default: the shipped one).
+        cache: candidate cache folder (default: OUT/cache); reused by any run with the same flow and settings.
+        steps: total optimisation steps.
+        batch_size: samples (each with K candidates) per step.
+        lr: peak AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        warmup: linear learning-rate warm-up steps.
+        lam: weight of the softmax-weighted optimizer cost in the loss.
+        num_candidates: K, candidates per sample.
+        stride: keep every stride-th frame step of each file.
+        min_speed: leave out people slower than this over the horizon (m/s).
+        speed_margin: the projection's speed bound is max(1.0, speed_margin * the person's speed).
+        exclude_scene: leave out the files of this scene (eth, hotel, zara, univ), e.g. to test on it.
+        val_fraction: fraction of the people held out for validation.
+        val_every: steps between validations.
+        ckpt_every: steps between checkpoints.
+        init_from_flow: start the context encoder and normaliser from the flow model's.
+        seed: seed of the candidates' noise, the initial weights and the data order.
+        resume: continue from OUT/training_state.pt when it exists.
+        progress: show progress bars.
+        model: the scorer architecture.
+    """
+    if not (math.isfinite(val_fraction) and 0 <= val_fraction < 1):
+        raise ConfigError(f"val_fraction must be in [0, 1), got {val_fraction!r}")
+    files = tuple(p for p in human if exclude_scene is None or scene_name(p) != exclude_scene)
+    if not files:
+        raise ConfigError(f"exclude_scene={exclude_scene!r} leaves none of the human files {list(human)}")
+    config = TrainScorerConfig(steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup=warmup,
+                               lam=lam, val_every=val_every, ckpt_every=ckpt_every, init_from_flow=init_from_flow,
+                               seed=seed, progress=progress, model=copy.deepcopy(model))
+    candidates = CandidateConfig(num_candidates=num_candidates, stride=stride, min_speed=min_speed,
+                                 speed_margin=speed_margin, seed=seed)
+    flow_model, fingerprint = load_flow(flow)
+    cands = load_candidates(files, flow_model, fingerprint, candidates, cache or Path(out) / "cache", progress)
+    train, val = split_by_person(cands, val_fraction)
+    meta = {"flow": fingerprint, "flow_dir": str(flow or WEIGHTS_DIR / "flow"), "files": [Path(p).stem for p in files],
+            "scenes": sorted(set(cands.scene.tolist())), "samples": len(cands), "candidates": asdict(candidates)}
+    return fit_scorer(train, val, out, config, flow_model, resume=resume, meta=meta)

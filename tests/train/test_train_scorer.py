@@ -1,0 +1,278 @@
+"""Scorer training on human walks: candidates (made as the planner makes them, cached, resumable), labels,
+the loop (learns, checkpoints, resumes bit for bit) and the `train-scorer` entry point; tiny models only."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crowdfm.data.human import human_samples
+from crowdfm.errors import CheckpointError, ConfigError, DataError
+from crowdfm.models.checkpoint import load_training_state, save_model
+from crowdfm.models.encoders import EncoderConfig
+from crowdfm.models.flow import FlowModel, FlowModelConfig
+from crowdfm.models.inputs import observation_batch
+from crowdfm.models.scorer import ScorerConfig, closest_candidate
+from crowdfm.models.scorer_checkpoint import load_scorer, load_scorer_meta
+from crowdfm.models.unet import UNetConfig
+from crowdfm.observation import Observation
+from crowdfm.planning.base import make_planner
+from crowdfm.planning.crowdfm_planner import CrowdFMConfig
+from crowdfm.train import scorer as train_module
+from crowdfm.train.scorer import (
+    HUMAN, OBS_KEYS, CandidateConfig, CandidateSet, TrainScorerConfig, _candidates_of, evaluate, fit_scorer,
+    generate_candidates, load_flow, path_distance, split_by_person, train_scorer,
+)
+from crowdfm.trajectory import DEFAULT_BASIS
+
+ENCODER = EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1)
+TINY_FLOW = FlowModelConfig(encoder=ENCODER, unet=UNetConfig(channels=(16,), time_dim=8))
+TINY_SCORER = ScorerConfig(encoder=ENCODER, d_model=16, traj_channels=16, num_heads=4, num_layers=1)
+K = 8
+FAST = CandidateConfig(num_candidates=K, flow_steps=2, stride=3)
+
+
+def write_tracks(path: Path, people: dict) -> Path:
+    """people: id -> (frames (T,), xy (T, 2)); tab-separated rows in frame order, like ETH/UCY."""
+    rows = sorted((f, pid, x, y) for pid, (frames, xy) in people.items() for f, (x, y) in zip(frames, xy))
+    path.write_text("".join(f"{f:.1f}\t{pid:.1f}\t{float(x)!r}\t{float(y)!r}\n" for f, pid, x, y in rows))
+    return path
+
+
+def walkers(path: Path, speeds=(1.2, 0.7, 1.8)) -> Path:
+    """Straight walkers at the given speeds in different directions, frames 0..300 (2.5 Hz)."""
+    frames = np.arange(0, 310, 10)
+    t = frames / 10 * 0.4
+    people = {}
+    for i, v in enumerate(speeds):
+        angle = 2.0 * i
+        start = np.array([3.0 * i, -2.0 * i])
+        people[i + 1] = (frames, start + t[:, None] * v * np.array([np.cos(angle), np.sin(angle)]))
+    return write_tracks(path, people)
+
+
+@pytest.fixture(scope="module")
+def flow_dir(tmp_path_factory) -> Path:
+    """A random-init tiny flow whose normaliser is fitted to straight lines (samples look like paths in metres)."""
+    torch.manual_seed(0)
+    model = FlowModel(TINY_FLOW)
+    rng = np.random.default_rng(0)
+    lines = np.stack([DEFAULT_BASIS.straight_line(np.zeros(2), s * np.array([np.cos(a), np.sin(a)]))
+                      for s, a in zip(rng.uniform(0.3, 1.5, 128), rng.uniform(-0.6, 0.6, 128))])
+    model.normalizer.fit(torch.as_tensor(lines, dtype=torch.float32), observation_batch([Observation.empty()]))
+    return save_model(model, tmp_path_factory.mktemp("flow"))
+
+
+@pytest.fixture(scope="module")
+def flow(flow_dir):
+    return load_flow(str(flow_dir))
+
+
+def synthetic_set(n: int, k: int = K, seed: int = 0) -> CandidateSet:
+    """A learnable toy: candidates are straight lines in random directions and speeds, the person walks on
+    at their current velocity, so the right candidate is the one that matches `velocity`."""
+    rng = np.random.default_rng(seed)
+    angles, speeds = rng.uniform(-1.0, 1.0, (n, k)), rng.uniform(0.4, 1.6, (n, k))
+    vel = np.stack([speeds * np.cos(angles), speeds * np.sin(angles)], -1)  # (n, k, 2)
+    cands = vel[..., None] * DEFAULT_BASIS.straight_line(np.zeros(2), np.ones(2))[None, None]  # (n, k, 2, 11)
+    truth = rng.integers(0, k, n)
+    v0 = vel[np.arange(n), truth] + rng.normal(0, 0.03, (n, 2))  # (n, 2)
+    obs = [Observation.empty(goal=tuple(5 * v0[i] / np.linalg.norm(v0[i])), velocity=tuple(v0[i])) for i in range(n)]
+    return CandidateSet(
+        observation={key: np.stack([getattr(o, key) for o in obs]) for key in OBS_KEYS},
+        future=(v0[:, None, :] * DEFAULT_BASIS.times[:, None]).astype(np.float32),
+        speed=np.linalg.norm(v0, axis=1).astype(np.float32), v_max=np.ones(n, np.float32),
+        candidates=cands.astype(np.float32), residual=rng.uniform(0, 0.5, (n, k)).astype(np.float32),
+        ped_id=np.arange(n), frame=np.zeros(n, np.int64), source=np.array(["toy"] * n), scene=np.array(["toy"] * n),
+    )
+
+
+# ---------------------------------------------------------------------------------------------- labels
+@given(b=st.integers(1, 3), k=st.integers(1, 6), seed=st.integers(0, 2**31))
+@settings(max_examples=25, deadline=None)
+def test_label_is_the_argmin_of_the_path_distance(b, k, seed):
+    rng = np.random.default_rng(seed)
+    paths, future = rng.normal(size=(b, k, 50, 2)), rng.normal(size=(b, 50, 2))
+    slow = np.array([[np.mean([np.hypot(*(paths[i, j, t] - future[i, t])) for t in range(50)]) for j in range(k)]
+                     for i in range(b)])
+    dist = path_distance(torch.as_tensor(paths), torch.as_tensor(future)).numpy()
+    np.testing.assert_allclose(dist, slow, rtol=1e-12)
+    assert closest_candidate(torch.as_tensor(paths), torch.as_tensor(future)).tolist() == slow.argmin(1).tolist()
+
+
+# ---------------------------------------------------------------------------------------------- candidates
+def test_candidate_config_validation_and_speed_bound():
+    with pytest.raises(ConfigError, match="num_candidates"):
+        CandidateConfig(num_candidates=0)
+    with pytest.raises(ConfigError, match="speed_margin"):
+        CandidateConfig(speed_margin=float("nan"))
+    with pytest.raises(ConfigError, match="min_speed"):
+        CandidateConfig(min_speed=-1.0)
+    cfg = CandidateConfig()
+    assert cfg.v_max(0.5) == 1.0 and cfg.v_max(1.5) == pytest.approx(1.8)
+
+
+def test_candidates_are_the_planners_at_robot_speed(flow, flow_dir, tmp_path):
+    """For a person slow enough that the speed bound stays at the robot's 1 m/s, a sample's candidates are
+    exactly what `crowdfm-cost` computes for the same observation and noise seed."""
+    path = walkers(tmp_path / "w.txt", speeds=(0.7,))
+    s = next(iter(human_samples(path, config=HUMAN)))
+    config = CandidateConfig(num_candidates=K, flow_steps=3)
+    xi, residual, v_max = _candidates_of(flow[0], s.observation, s.speed, config, torch.Generator().manual_seed(3))
+    assert v_max == 1.0 and xi.shape == (K, 2, 11) and residual.shape == (K,)
+    plan = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=K, steps=3, seed=3)).plan(s.observation)
+    np.testing.assert_allclose(xi, plan.candidates, atol=1e-6)
+
+
+def test_generation_caches_resumes_and_does_not_depend_on_chunking(flow, tmp_path, monkeypatch):
+    path = walkers(tmp_path / "w.txt")
+    whole = generate_candidates(path, *flow, FAST, tmp_path / "whole", progress=False)
+    expected = len(list(human_samples(path, FAST.stride, FAST.min_speed, HUMAN)))
+    assert len(whole) == expected > 10
+    assert whole.candidates.shape == (expected, K, 2, 11) and whole.residual.shape == (expected, K)
+    np.testing.assert_allclose(whole.v_max, np.maximum(1.0, 1.2 * whole.speed), rtol=1e-6)
+    starts = DEFAULT_BASIS.positions(whole.candidates)[:, :, 0]  # (S, K, 2) the projection pins the start
+    np.testing.assert_allclose(starts, 0.0, atol=1e-4)
+
+    # killed after the first chunk of 4: the rerun finishes from there and matches the uninterrupted run
+    monkeypatch.setattr(train_module, "CHUNK", 4)
+    real_chunk, calls = train_module._chunk, []
+
+    def dies_on_second(*args):
+        calls.append(args[2])  # index of the chunk's first sample
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_chunk(*args)
+
+    monkeypatch.setattr(train_module, "_chunk", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
+    monkeypatch.setattr(train_module, "_chunk", real_chunk)
+    resumed = generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
+    for key, value in whole.arrays().items():
+        np.testing.assert_array_equal(resumed.arrays()[key], value, err_msg=key)
+
+    # a complete cache is read back without touching the flow; other settings get another folder
+    monkeypatch.setattr(train_module, "_candidates_of", lambda *a: pytest.fail("the cache was not used"))
+    again = generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
+    np.testing.assert_array_equal(again.candidates, whole.candidates)
+    monkeypatch.undo()
+    generate_candidates(path, *flow, CandidateConfig(num_candidates=K, flow_steps=2, stride=4), tmp_path / "killed", progress=False)
+    assert len(list((tmp_path / "killed").iterdir())) == 2
+
+
+def test_faster_person_gets_a_higher_speed_bound_and_no_sample_file_gives_none(flow, tmp_path):
+    path = walkers(tmp_path / "w.txt", speeds=(2.0,))
+    cands = generate_candidates(path, *flow, FAST, tmp_path / "cache", progress=False)
+    np.testing.assert_allclose(cands.v_max, 2.4, rtol=1e-4)
+    slow = walkers(tmp_path / "slow.txt", speeds=(0.1,))
+    assert generate_candidates(slow, *flow, FAST, tmp_path / "cache", progress=False) is None  # all below min_speed
+
+
+def test_a_corrupt_cache_chunk_is_an_error_naming_it(flow, tmp_path):
+    path = walkers(tmp_path / "w.txt", speeds=(1.0,))
+    generate_candidates(path, *flow, FAST, tmp_path / "cache", progress=False)
+    (chunk,) = (tmp_path / "cache").glob("*/chunk_00000.npz")
+    chunk.write_bytes(b"truncated")
+    with pytest.raises(DataError, match="chunk_00000.npz: unreadable candidate cache chunk"):
+        generate_candidates(path, *flow, FAST, tmp_path / "cache", progress=False)
+
+
+def test_split_by_person_keeps_each_person_on_one_side():
+    cands = synthetic_set(400)
+    cands.ped_id[:] = np.arange(400) // 4  # 100 people, 4 samples each
+    train, val = split_by_person(cands, 0.2)
+    assert len(train) + len(val) == 400
+    assert not set(train.ped_id.tolist()) & set(val.ped_id.tolist())
+    assert 0.08 < len(val) / 400 < 0.35
+    assert split_by_person(cands, 0.0)[1] is None
+
+
+# ---------------------------------------------------------------------------------------------- training
+def test_learns_to_pick_the_candidate_the_person_follows(tmp_path):
+    torch.set_num_threads(1)
+    config = TrainScorerConfig(steps=120, batch_size=32, lr=3e-3, warmup=10, val_every=60, ckpt_every=120,
+                               init_from_flow=False, progress=False, model=TINY_SCORER)
+    result = fit_scorer(synthetic_set(256), synthetic_set(64, seed=1), tmp_path, config)
+    first, last = result.history["val"][0], result.history["val"][-1]
+    assert [v["step"] for v in result.history["val"]] == [60, 120]
+    assert last["accuracy"] > 0.6 > 1 / K  # chance is 1/8
+    torch.manual_seed(0)
+    untrained = train_module._init_scorer(config, synthetic_set(8), None)
+    assert last["hlp"] < 0.5 * evaluate(untrained, synthetic_set(64, seed=1), config.lam)["hlp"]
+    assert last["best_of_k"] < 0.1 and last["loss"] < first["loss"]
+
+
+def test_resume_after_a_kill_is_bit_identical(tmp_path, monkeypatch):
+    config = TrainScorerConfig(steps=10, batch_size=8, warmup=2, val_every=5, ckpt_every=4, init_from_flow=False,
+                               progress=False, model=TINY_SCORER)
+    train, val = synthetic_set(24), synthetic_set(8, seed=1)
+    whole = fit_scorer(train, val, tmp_path / "whole", config)
+
+    real_save = train_module.save_scorer
+    monkeypatch.setattr(train_module, "save_scorer", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):  # dies right after the first training state (step 4) is on disk
+        fit_scorer(train, val, tmp_path / "killed", config)
+    monkeypatch.setattr(train_module, "save_scorer", real_save)
+    assert load_training_state(tmp_path / "killed")["step"] == 4
+    real_clip, updates = torch.nn.utils.clip_grad_norm_, []
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda *a, **kw: updates.append(1) or real_clip(*a, **kw))
+    resumed = fit_scorer(train, val, tmp_path / "killed", config)
+    assert len(updates) == 6  # it went on from step 4, it did not start over
+    assert resumed.history == whole.history
+    for name, value in whole.scorer.state_dict().items():
+        assert torch.equal(value, resumed.scorer.state_dict()[name]), name
+    other = TrainScorerConfig(**{**config.__dict__, "model": ScorerConfig(encoder=ENCODER, d_model=32, num_layers=1)})
+    with pytest.raises(CheckpointError, match="d_model is 16, expected 32"):  # another model refuses to resume
+        fit_scorer(train, val, tmp_path / "killed", other)
+
+
+def test_init_from_flow_copies_the_encoder_and_checks_it_matches(flow):
+    model = flow[0]
+    config = TrainScorerConfig(steps=1, progress=False, model=TINY_SCORER)
+    scorer = train_module._init_scorer(config, synthetic_set(4), model)
+    for name, value in model.encoder.state_dict().items():
+        assert torch.equal(scorer.encoder.state_dict()[name], value), name
+    assert torch.equal(scorer.normalizer.xi_std, model.normalizer.xi_std)
+    with pytest.raises(ConfigError, match="differs from the flow's"):
+        train_module._init_scorer(TrainScorerConfig(steps=1, model=ScorerConfig(encoder=EncoderConfig(d_model=32),
+                                                                                d_model=32)), synthetic_set(4), model)
+    with pytest.raises(ConfigError, match="lam"):
+        TrainScorerConfig(lam=-1.0)
+
+
+def test_train_scorer_entry_point_writes_outputs(flow_dir, tmp_path):
+    eth = walkers(tmp_path / "biwi_eth_toy.txt")
+    zara = walkers(tmp_path / "crowds_zara_toy.txt", speeds=(1.0, 1.4))
+    out = tmp_path / "run"
+    result = train_scorer(human=(str(eth), str(zara)), out=str(out), flow=str(flow_dir), steps=4, batch_size=4,
+                          warmup=1, num_candidates=K, stride=3, exclude_scene="zara", val_fraction=0.4, val_every=2,
+                          ckpt_every=2, progress=False, model=TINY_SCORER)
+    names = {p.name for p in out.iterdir()}
+    assert {"model.safetensors", "config.json", "training_state.pt", "history.json", "curves.png", "cache"} <= names
+    assert [p.name.split("-")[0] for p in (out / "cache").iterdir()] == ["biwi_eth_toy"]  # zara left out
+    meta = load_scorer_meta(out)
+    assert meta["scenes"] == ["eth"] and meta["files"] == ["biwi_eth_toy"]
+    loaded = load_scorer(out, expected=TINY_SCORER)
+    for name, value in result.scorer.state_dict().items():
+        assert torch.equal(value, loaded.state_dict()[name]), name
+    assert len(json.loads((out / "history.json").read_text())["train"]) == 4
+    assert (out / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ConfigError, match="leaves none"):
+        train_scorer(human=(str(zara),), out=str(out), flow=str(flow_dir), exclude_scene="zara")
+    with pytest.raises(CheckpointError, match="no_flow_here"):
+        train_scorer(human=(str(eth),), out=str(out), flow=str(tmp_path / "no_flow_here"))
+    with pytest.raises(DataError, match="no human samples"):
+        train_scorer(human=(str(walkers(tmp_path / "still.txt", speeds=(0.05,))),), out=str(tmp_path / "x"),
+                     flow=str(flow_dir), num_candidates=K, progress=False)
+
+
+def test_cli_signature_parses():
+    tyro = pytest.importorskip("tyro")
+    with pytest.raises(SystemExit) as exit_info:
+        tyro.cli(train_scorer, args=["--help"])
+    assert exit_info.value.code == 0
