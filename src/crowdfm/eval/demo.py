@@ -6,8 +6,8 @@ from pathlib import Path
 
 from crowdfm.eval.runner import run
 
-DEFAULT_PLANNER = "cem"
-"""the planner the demo runs (switches to the pretrained `crowdfm` planner once its weights ship)"""
+DEFAULT_PLANNER = "crowdfm"
+"""the planner the demo runs: the pretrained Crowd-FM planner with the weights shipped in the package"""
 
 
 def demo(*, out: str = "runs/demo", planner: str = DEFAULT_PLANNER, scenario: str = "plaza", seed: int = 0,
