@@ -52,18 +52,26 @@ def save_model(model: FlowModel, directory: str | os.PathLike) -> Path:
     return directory
 
 
-def load_config(directory: str | os.PathLike) -> FlowModelConfig:
-    """The `FlowModelConfig` stored in `directory/config.json`."""
+def read_checkpoint_json(directory: str | os.PathLike, format: str, kind: str = "") -> dict:
+    """The parsed `directory/config.json` of a checkpoint whose "format" must be `format` (CheckpointError
+    naming the file otherwise); `kind` ("scorer ", ...) only words the message."""
     path = Path(directory) / CONFIG_FILE
     try:
         saved = json.loads(path.read_text())
     except FileNotFoundError:
-        raise CheckpointError(f"no {CONFIG_FILE} in checkpoint folder {Path(directory)}") from None
+        raise CheckpointError(f"no {CONFIG_FILE} in {kind}checkpoint folder {Path(directory)}") from None
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path} is not valid JSON: {e}") from None
-    if not isinstance(saved, dict) or saved.get("format") != FORMAT:
+    if not isinstance(saved, dict) or saved.get("format") != format:
         found = saved.get("format") if isinstance(saved, dict) else type(saved).__name__
-        raise CheckpointError(f"{path}: format must be {FORMAT!r}, got {found!r}")
+        raise CheckpointError(f"{path}: format must be {format!r}, got {found!r}")
+    return saved
+
+
+def load_config(directory: str | os.PathLike) -> FlowModelConfig:
+    """The `FlowModelConfig` stored in `directory/config.json`."""
+    path = Path(directory) / CONFIG_FILE
+    saved = read_checkpoint_json(directory, FORMAT)
     try:
         return FlowModelConfig.from_dict(saved["config"])
     except (ConfigError, TypeError) as e:

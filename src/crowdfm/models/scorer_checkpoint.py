@@ -23,7 +23,14 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from crowdfm.errors import CheckpointError, ConfigError
-from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, check_config, load_state
+from crowdfm.models.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    atomic_write,
+    check_config,
+    load_state,
+    read_checkpoint_json,
+)
 from crowdfm.models.scorer import Scorer, ScorerConfig
 
 FORMAT = "crowdfm.scorer/1"
@@ -43,17 +50,7 @@ def save_scorer(scorer: Scorer, directory: str | os.PathLike, meta: dict | None 
 
 def _read(directory: str | os.PathLike) -> dict:
     """The parsed config.json of a scorer checkpoint (format checked)."""
-    path = Path(directory) / CONFIG_FILE
-    try:
-        saved = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CheckpointError(f"no {CONFIG_FILE} in scorer checkpoint folder {Path(directory)}") from None
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path} is not valid JSON: {e}") from None
-    if not isinstance(saved, dict) or saved.get("format") != FORMAT:
-        found = saved.get("format") if isinstance(saved, dict) else type(saved).__name__
-        raise CheckpointError(f"{path}: format must be {FORMAT!r}, got {found!r}")
-    return saved
+    return read_checkpoint_json(directory, FORMAT, kind="scorer ")
 
 
 def load_scorer_config(directory: str | os.PathLike) -> ScorerConfig:

@@ -144,3 +144,20 @@ def velocity_plan(
     (v, omega), or None when unsafe so that the controller brakes. `extra` goes to Plan (timings, info, ...)."""
     coeffs = basis.fit(path)  # (2, n+1)
     return Plan(coeffs=coeffs, waypoints=basis.positions(coeffs), safe=safe, command=command, **extra)
+
+
+class SteeringPlanner:
+    """What the velocity-choosing baselines share: a config (`config_type()` by default), the basis their
+    rollouts are fitted to, and the last commanded turn rate (the observation carries only the linear velocity)."""
+
+    config_type: type
+
+    def __init__(self, config=None, basis=None):
+        from crowdfm.trajectory import DEFAULT_BASIS
+
+        self.config = config or self.config_type()
+        self.basis = basis or DEFAULT_BASIS
+        self.reset()
+
+    def reset(self) -> None:
+        self._omega = 0.0

@@ -13,9 +13,8 @@ import numpy as np
 
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
-from crowdfm.planning.baselines.common import SteerConfig, check_positive, dynamic_window, pursuit_path, steer, velocity_plan
+from crowdfm.planning.baselines.common import SteeringPlanner, SteerConfig, check_positive, dynamic_window, pursuit_path, steer, velocity_plan
 from crowdfm.sim.robot import RobotConfig
-from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 
 @dataclass(frozen=True)
@@ -34,16 +33,9 @@ class GoalConfig:
 
 
 @register_planner("goal")
-class GoalPlanner:
+class GoalPlanner(SteeringPlanner):
     name = "goal"
-
-    def __init__(self, config: GoalConfig | None = None, basis: BernsteinBasis = DEFAULT_BASIS):
-        self.config = config or GoalConfig()
-        self.basis = basis
-        self.reset()
-
-    def reset(self) -> None:
-        self._omega = 0.0  # last commanded turn rate (the observation carries only the linear velocity)
+    config_type = GoalConfig
 
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()

@@ -34,10 +34,10 @@ from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.baselines.common import (
+    SteeringPlanner,
     SteerConfig, braking_path, check_positive, dynamic_window, pursuit_path, steer, turned, velocity_plan,
 )
 from crowdfm.sim.robot import RobotConfig
-from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 EPS = 1e-5  # RVO_EPSILON
 
@@ -212,16 +212,9 @@ def orca_velocity(obs: Observation, cfg: ORCAConfig) -> tuple[np.ndarray, np.nda
 
 
 @register_planner("orca")
-class ORCAPlanner:
+class ORCAPlanner(SteeringPlanner):
     name = "orca"
-
-    def __init__(self, config: ORCAConfig | None = None, basis: BernsteinBasis = DEFAULT_BASIS):
-        self.config = config or ORCAConfig()
-        self.basis = basis
-        self.reset()
-
-    def reset(self) -> None:
-        self._omega = 0.0  # last commanded turn rate (the observation carries only the linear velocity)
+    config_type = ORCAConfig
 
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()

@@ -29,10 +29,10 @@ from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.baselines.common import (
+    SteeringPlanner,
     SteerConfig, check_positive, dynamic_window, pursuit_path, steer, turned, velocity_plan,
 )
 from crowdfm.sim.robot import RobotConfig
-from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 
 @dataclass(frozen=True)
@@ -114,16 +114,9 @@ def social_force(
 
 
 @register_planner("sfm")
-class SFMPlanner:
+class SFMPlanner(SteeringPlanner):
     name = "sfm"
-
-    def __init__(self, config: SFMConfig | None = None, basis: BernsteinBasis = DEFAULT_BASIS):
-        self.config = config or SFMConfig()
-        self.basis = basis
-        self.reset()
-
-    def reset(self) -> None:
-        self._omega = 0.0  # last commanded turn rate (the observation carries only the linear velocity)
+    config_type = SFMConfig
 
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()
