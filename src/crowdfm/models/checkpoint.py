@@ -85,15 +85,21 @@ def load_model(directory: str | os.PathLike, expected: FlowModelConfig | None = 
     if expected is not None:
         check_config(expected, config)
     model = FlowModel(config)
+    load_weights(model, directory)
+    return model
+
+
+def load_weights(module: nn.Module, directory: str | os.PathLike, kind: str = "") -> None:
+    """Load `directory/model.safetensors` into `module` (every tensor's name and shape checked by `load_state`);
+    `kind` ("scorer ", ...) only words the message."""
     path = Path(directory) / WEIGHTS_FILE
     try:
         tensors = load_file(str(path))
     except FileNotFoundError:
-        raise CheckpointError(f"no {WEIGHTS_FILE} in checkpoint folder {Path(directory)}") from None
+        raise CheckpointError(f"no {WEIGHTS_FILE} in {kind}checkpoint folder {Path(directory)}") from None
     except SafetensorError as e:
         raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
-    load_state(model, tensors, source=str(path))
-    return model
+    load_state(module, tensors, source=str(path))
 
 
 def check_config(expected: Any, saved: Any, prefix: str = "") -> None:

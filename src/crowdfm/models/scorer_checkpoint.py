@@ -19,8 +19,7 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.models.checkpoint import (
@@ -28,7 +27,7 @@ from crowdfm.models.checkpoint import (
     WEIGHTS_FILE,
     atomic_write,
     check_config,
-    load_state,
+    load_weights,
     read_checkpoint_json,
 )
 from crowdfm.models.scorer import Scorer, ScorerConfig
@@ -74,12 +73,5 @@ def load_scorer(directory: str | os.PathLike, expected: ScorerConfig | None = No
     if expected is not None:
         check_config(expected, config)
     scorer = Scorer(config)
-    path = Path(directory) / WEIGHTS_FILE
-    try:
-        tensors = load_file(str(path))
-    except FileNotFoundError:
-        raise CheckpointError(f"no {WEIGHTS_FILE} in scorer checkpoint folder {Path(directory)}") from None
-    except SafetensorError as e:
-        raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
-    load_state(scorer, tensors, source=str(path))
+    load_weights(scorer, directory, kind="scorer ")
     return scorer.eval()
