@@ -68,12 +68,11 @@ class Robot:
         v, w = self.clip_command(v_cmd, omega_cmd, dt)
         self.accel = (v - self.v) / dt
         x, y, th = self.pose
-        if abs(w) < 1e-9:
-            x += v * np.cos(th) * dt
-            y += v * np.sin(th) * dt
-        else:
-            x += v / w * (np.sin(th + w * dt) - np.sin(th))
-            y -= v / w * (np.cos(th + w * dt) - np.cos(th))
+        # The arc's chord: length v dt sinc(w dt / 2) along the mean heading th + w dt / 2. (The textbook
+        # v / w (sin(th + w dt) - sin th) loses every digit to cancellation when w is tiny but nonzero.)
+        chord = v * dt * np.sinc(w * dt / (2 * np.pi))
+        x += chord * np.cos(th + w * dt / 2)
+        y += chord * np.sin(th + w * dt / 2)
         th = (th + w * dt + np.pi) % (2 * np.pi) - np.pi
         self.pose = np.array([x, y, th])
         self.v, self.omega = v, w
