@@ -23,6 +23,7 @@ from crowdfm.models.flow import CollisionGuidance, FlowModel, FlowModelConfig, G
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
+from timing import median_ms
 
 SIZES = {
     "small (32,) x1": UNetConfig(channels=(32,), blocks=1),
@@ -40,17 +41,6 @@ def full_scene(seed: int = 0) -> Observation:
     obs.peds[:] = np.concatenate([rng.uniform(-4, 4, size=(10, 2)), rng.normal(size=(10, 2))], axis=1)
     obs.peds_mask[:] = True
     return obs
-
-
-def median_ms(fn, reps: int, clock=time.perf_counter) -> float:
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(reps):
-        start = clock()
-        fn()
-        times.append(clock() - start)
-    return float(np.median(times) * 1e3)
 
 
 def single_thread_cpu_ms(fn, reps: int, threads: int) -> float:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from crowdfm.sim.lidar import Lidar, LidarConfig
+from timing import median_ms
 
 CIRCLES = (35, 100, 500, 1000)
 WALLS = 40
@@ -56,15 +57,6 @@ def dense_scan(lidar: Lidar, pose, walls, centres, radii) -> np.ndarray:
     ct = np.where(b - root >= 0, b - root, b + root)
     circle_t = np.where((disc >= 0) & (ct >= 0), ct, np.inf).min(axis=1)
     return np.minimum(np.minimum(wall_t, circle_t), lidar.config.range)
-
-
-def median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
 
 
 def main() -> None:

@@ -21,17 +21,7 @@ import torch
 from crowdfm.observation import Observation
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
 from crowdfm.planning.projection import Projection, ProjectionConfig
-
-
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e3)
+from timing import median_ms, sample_ms
 
 
 def projection_problem(B: int, rng: np.random.Generator):
@@ -68,8 +58,9 @@ def main() -> None:
     proj = Projection(ProjectionConfig())
     for B in (64, 256, 1000):
         problem = projection_problem(B, rng)
-        ms = median_ms(lambda: proj.project(*problem), args.repeats if B < 1000 else max(5, args.repeats // 3))
-        rows.append({"case": f"projection B={B}", "median_ms": ms})
+        times = sample_ms(lambda: proj.project(*problem), args.repeats if B < 1000 else max(5, args.repeats // 3))
+        rows.append({"case": f"projection B={B}", "median_ms": float(np.median(times)),
+                     "quartiles_ms": [float(q) for q in np.percentile(times, [25, 75])]})
     obs = crowded_observation(rng)
     for name in ("priest", "default", "fast"):
         planner = CEMPlanner(CEMConfig.preset(name))
@@ -88,10 +79,12 @@ def main() -> None:
     machine = {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
                "torch": torch.__version__, "threads": torch.get_num_threads()}
     print(f"machine: {machine}")
-    print(f"{'case':<28}{'median ms':>12}{'ratio':>9}   ratio: to projection B=64 / to cem default")
+    print(f"{'case':<28}{'median ms':>12}{'ratio':>9}   ratio: to projection B=64 / to cem default; quartiles in ms")
     for r in rows:
         extra = "  " + ", ".join(f"{k} {v:.1f}" for k, v in r.get("stages_ms", {}).items())
-        print(f"{r['case']:<28}{r['median_ms']:>12.2f}{r['ratio']:>9.2f}{extra if 'stages_ms' in r else ''}")
+        if "quartiles_ms" in r:
+            extra = "  quartiles {:.2f} / {:.2f}".format(*r["quartiles_ms"])
+        print(f"{r['case']:<28}{r['median_ms']:>12.2f}{r['ratio']:>9.2f}{extra}")
     out = Path(__file__).resolve().parent / "results" / "bench_projection.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))

@@ -137,6 +137,30 @@ def test_per_sample_obstacles_and_masks_match_reference():
         assert residual[b].item() == pytest.approx(r_ref, abs=1e-6)
 
 
+@pytest.mark.parametrize("shared_mask", [True, False])
+def test_equal_counts_on_different_slots_and_per_sample_obstacles_match_reference(shared_mask):
+    """Per-sample obstacles with one mask for the batch (its masked slots are dropped), or per-sample masks with
+    the same number of active slots on different slots (one KKT inverse for the batch, masked slots offset)."""
+    rng = np.random.default_rng(11)
+    cfg = ProjectionConfig(iterations=3, num_static=4, num_dynamic=1)
+    B, O = 3, 5
+    coeffs, init, _, _, _ = random_problem(rng, B, O)
+    obstacles = torch.tensor(np.concatenate([rng.uniform([-1, -2], [5, 2], (B, O, 2)),
+                                             rng.normal(0, 0.5, (B, O, 2))], axis=2))
+    if shared_mask:
+        mask = torch.tensor([[True, False, True, True, False]])
+    else:
+        mask = torch.tensor([[True, False, True, False, True], [False, True, True, True, False],
+                             [True, True, False, False, True]])
+    radii = torch.tensor(rng.uniform(0, 0.3, (B, O)))
+    out, residual, _ = Projection(cfg, BASIS).project(coeffs, init, obstacles, mask, radii)
+    for b in range(B):
+        c_ref, r_ref = ref_project(cfg, BASIS, coeffs[b].numpy(), init[0].numpy(), obstacles[b].numpy(),
+                                   mask[0 if shared_mask else b].numpy(), radii[b].numpy())
+        np.testing.assert_allclose(out[b].numpy(), c_ref, atol=1e-6)
+        assert residual[b].item() == pytest.approx(r_ref, abs=1e-6)
+
+
 def test_point_on_obstacle_centre_is_pushed_along_x():
     """atan2(0, 0) = 0: a sample exactly on an obstacle centre gets the same treatment as the reference."""
     cfg = ProjectionConfig(iterations=1, num_static=1, num_dynamic=0)

@@ -104,16 +104,25 @@ class Projection:
             kkt[m, :n, :n] = base + config.rho * m * (P.T @ P)
             kkt[m, :n, n:] = A_eq.T
             kkt[m, n:, :n] = A_eq
-        self._kkt_inv = np.linalg.inv(kkt)  # (max_obstacles + 1, n+E, n+E), float64
+        kkt_inv = np.linalg.inv(kkt)  # (max_obstacles + 1, n+E, n+E), float64
+        # The c-update in row-vector form, c = [rhs_c, b_eq] @ kkt_inv^T, split into its two blocks, and with
+        # rhs_c = c_bar + lam + rho (c_prev G_m - Z) (G_m = M^T W_m M, W_m = diag(m, 1, 1): see project) the map
+        # of the previous iterate folded in: c = (c_bar + lam - rho Z) @ K_m + b_eq @ E_m + c_prev @ H_m.
+        K = kkt_inv[:, :n, :n].transpose(0, 2, 1)  # (m, n, n)
+        E = kkt_inv[:, :n, n:].transpose(0, 2, 1)  # (m, E, n)
+        m = np.arange(config.max_obstacles + 1)[:, None, None]
+        G = (base - np.eye(n)) + config.rho * m * (P.T @ P)  # (m, n, n) = rho M^T W_m M
+        self._linear = (K, E, G @ K)  # float64
         self._cache: dict = {}
 
     def _tensors(self, dtype, device):
-        """KKT inverses and basis matrices as torch tensors (cached per dtype/device)."""
+        """Linear maps of the c-update and basis matrices as torch tensors (cached per dtype/device)."""
         key = (dtype, str(device))
         if key not in self._cache:
             as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
             b = self.basis
-            self._cache[key] = (as_t(self._kkt_inv), as_t(b.P), as_t(b.Pdot), as_t(b.Pddot), as_t(b.times))
+            M = np.concatenate([b.P, b.Pdot, b.Pddot])  # (3N, n): positions, velocities, accelerations
+            self._cache[key] = tuple(as_t(x) for x in self._linear) + (as_t(M), as_t(b.times))
         return self._cache[key]
 
     @torch.no_grad()
@@ -143,74 +152,117 @@ class Projection:
         """
         cfg = self.config
         coeffs, init, obstacles, mask, radii, end = self._validate(coeffs, init, obstacles, mask, radii, end)
-        dtype, device = coeffs.dtype, coeffs.device
-        kkt_inv, P, Pdot, Pddot, times = self._tensors(dtype, device)
-        B, n = coeffs.shape[0], coeffs.shape[2]
-        rho = cfg.rho
-        # Layout: the axis (x, y) leads every tensor, (2, B, ...), so that elementwise work runs over contiguous
-        # (B, O, N) planes (torch on CPU is slow at broadcasting over a trailing dimension of size 2).
+        out = self._iterate(coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix=False)
+        if not bool(torch.isfinite(out[0]).all()):  # rare: a sample exactly on an active obstacle centre
+            out = self._iterate(coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix=True)
+        return out
 
+    def _iterate(self, coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix):
+        """The alternating minimisation on validated inputs. on_centre_fix: treat a sample exactly on an active
+        obstacle centre as the reference does (atan2(0, 0) = 0 pushes it along +x); without it that sample's
+        push is 0 * inf = NaN, which project() detects and reruns with the fix (it costs a few ops per
+        iteration, so it is off on the first try)."""
+        cfg = self.config
+        dtype, device = coeffs.dtype, coeffs.device
+        K_all, E_all, H_all, M, times = self._tensors(dtype, device)
+        B, n = coeffs.shape[0], coeffs.shape[2]
+        N = times.shape[0]
+        rho = cfg.rho
+        # Layout: the axis (x, y) leads every tensor and the obstacle slot comes next, (2, O, B, N), so that
+        # elementwise work runs over contiguous (B, N) planes (torch on CPU is slow at broadcasting over a
+        # trailing dimension of size 2) and sums over the slots are sums of whole planes or one matmul.
+
+        if mask.shape[0] == 1:  # one obstacle set for the whole batch: keep only its active slots
+            keep = mask[0].nonzero().squeeze(1)
+            obstacles, radii, mask = obstacles[:, keep], radii[:, keep], mask[:, keep]
+        O = obstacles.shape[1]
         # Obstacles over the horizon, masked slots zeroed (their values never reach the arithmetic).
         obstacles = torch.where(mask[..., None], obstacles, torch.zeros((), dtype=dtype, device=device))
-        states = obstacles.permute(2, 0, 1)[..., None]  # (4, B|1, O, 1)
-        o_xy = states[:2] + states[2:] * times  # (2, B|1, O, N) predicted at constant velocity
-        # Circle radius per slot, 0 for masked slots: a zero radius never pushes, so r_o = 0 there.
-        a = ((cfg.robot_radius + radii) * mask)[..., None]  # (B|1, O, 1)
-        count = mask.sum(dim=1).expand(B)  # (B,) active slots per sample
-        K_t = kkt_inv[count].transpose(1, 2)  # (B, n+E, n+E) per-sample KKT inverse, transposed
-        M = torch.cat([P, Pdot, Pddot])  # (3N, n): positions, velocities, accelerations
-        N = P.shape[0]
-        weight = torch.ones(B, 3 * N, dtype=dtype, device=device)  # (B, 3N) target x gets the weight m
-        weight[:, :N] = count[:, None].to(dtype)
+        states = obstacles.permute(2, 1, 0)[..., None]  # (4, O, B|1, 1)
+        o_xy = states[:2] + states[2:] * times  # (2, O, B|1, N) predicted at constant velocity
+        # Circle radius per slot, 0 for masked slots: a zero radius never pushes, so r_o = 0 there. A masked
+        # slot's squared distance is offset by 1 so that it is never 0 (its push stays 1 - 0 * 1 -> 0).
+        a = ((cfg.robot_radius + radii) * mask).T[..., None]  # (O, B|1, 1)
+        masked = None if bool(mask.all()) else (~mask).to(dtype).T[..., None]  # (O, B|1, 1): None if all active
+        shared = obstacles.shape[0] == 1  # one obstacle set: sum_j o_j s_j is one matmul (see residuals)
+        if shared:
+            o_lin = obstacles[0].T.contiguous()  # (4, O): position and velocity of each slot at t = 0
+        one = torch.ones((), dtype=dtype, device=device)
         bound = torch.cat([torch.full((N,), cfg.v_max), torch.full((N,), cfg.a_max)]).to(dtype=dtype, device=device)
+
+        count = mask.sum(dim=1).expand(B)  # (B,) active slots per sample: it selects the linear maps
+        if bool((count == count[0]).all()):  # the same maps for the batch: plain matmuls over (2B, k)
+            m = int(count[0])
+            K, E, H = K_all[m], E_all[m], H_all[m]
+            lin = lambda base, X, A: torch.addmm(base, X, A)  # noqa: E731  base + (2B, k) @ (k, n)
+        else:  # per-sample maps: batched matmuls over B
+            K, E, H = (A.index_select(0, count) for A in (K_all, E_all, H_all))
+            lin = lambda base, X, A: base + (X.view(2, B, -1).transpose(0, 1) @ A).transpose(0, 1).reshape(2 * B, -1)  # noqa: E731,E501
 
         b_eq = init.expand(B, -1, -1)  # (B, 3, 2) rows: position, velocity, acceleration
         if not cfg.free_end:
             b_eq = torch.cat([b_eq, end.expand(B, -1)[:, None, :]], dim=1)  # (B, 4, 2) and the end point
-        b_eq = b_eq.permute(2, 0, 1)  # (2, B, E)
-        c_bar = coeffs.transpose(0, 1)  # (2, B, n)
+        b_eq = b_eq.permute(2, 0, 1).reshape(2 * B, -1)  # (2B, E)
+        c_bar = coeffs.transpose(0, 1).reshape(2 * B, n)  # (2B, n): rows x of every sample, then y
+        MT = M.T.contiguous()  # (n, 3N)
+        M = MT.T  # (3N, n) as a transposed view: R @ M runs ~1.5x faster on CPU than with M contiguous
+        a = a.expand(O, B, N).contiguous()  # (O, B, N): a same-shape operand takes torch's vectorised path (3x)
 
         def residuals(c):
-            """alpha/d step at coefficients c (2, B, n): R = [sum_j r_o, r_v, r_a] (2, B, 3N), states (2, B, 3N),
-            and the obstacle push factor s (B, O, N) with r_o = -w s (w: offset from the obstacle)."""
-            xva = c @ M.T  # (2, B, 3N) positions, velocities, accelerations at the sample times
-            w = xva[:, :, None, :N] - o_xy  # (2, B, O, N) offset from each obstacle
-            dist = torch.sqrt(w[0] * w[0] + w[1] * w[1])  # (B, O, N)
-            if dist.numel() and dist.amin() == 0:  # rare: atan2(0, 0) = 0 pushes a point on a centre along +x
-                on_centre = (dist == 0).to(dtype)
+            """alpha/d step at coefficients c (2B, n): R = [sum_j r_o, r_v, r_a] (2B, 3N) and (d2, s) (O, B, N),
+            the squared distance to each obstacle and the push factor, r_o = -w s, |r_o| = sqrt(d2) s."""
+            xva = (c @ MT).view(2, B, 3 * N)  # positions, velocities, accelerations at the sample times
+            pos = xva[..., :N]  # (2, B, N)
+            w = pos[:, None] - o_xy  # (2, O, B, N) offset from each obstacle
+            d2 = torch.square(w[0]) if masked is None else torch.addcmul(masked, w[0], w[0])
+            d2.addcmul_(w[1], w[1])  # (O, B, N)
+            if on_centre_fix:
+                on_centre = (d2 == 0).to(dtype)
                 w = torch.stack([w[0] + on_centre, w[1]])
-                dist = dist + on_centre
-            s = (a / dist - 1).clamp_(min=0.0)  # (B, O, N): r_o = w - a d (cos, sin) = -w s
+                d2 = d2 + on_centre
+            s = torch.addcmul(-one, d2.rsqrt(), a).clamp_(min=0.0)  # (O, B, N) a / |w| - 1, clamped
+            if shared and not on_centre_fix:
+                # sum_j w_j s_j = x sum_j s_j - sum_j (o_j + v_j t) s_j: one (4, O) @ (O, B N) matmul instead
+                # of forming w s. (Float rounding: |x| sum_j s_j eps, ~1e-6 m in float32 for metre-scale scenes.)
+                ov = (o_lin @ s.view(O, B * N)).view(4, B, N)  # sum_j o_j s_j and sum_j v_j s_j
+                ws = pos * s.sum(dim=0) - torch.addcmul(ov[:2], ov[2:], times)  # (2, B, N)
+            else:
+                ws = (w * s).sum(dim=1)  # (2, B, N)
             va = xva[..., N:]  # (2, B, 2N)
-            norm = torch.sqrt(va[0] * va[0] + va[1] * va[1])  # (B, 2N)
-            R = torch.cat([-(w * s).sum(dim=2), va * (1 - bound / norm).clamp_(min=0.0)], dim=2)  # (2, B, 3N)
-            return R, xva, dist * s
+            scale = torch.addcmul(one, torch.square(va[0]).addcmul_(va[1], va[1]).rsqrt_(), bound, value=-1.0)
+            R = torch.cat([ws.neg_(), va * scale.clamp_(min=0.0)], dim=2)  # (2, B, 3N)
+            return R.view(2 * B, 3 * N), (d2, s)
 
         def residual_norms(R, push):
             """||r_o||_F, ||r_v||_F, ||r_a||_F per sample: 3 x (B,)."""
-            r_o = torch.sqrt((push * push).sum(dim=(1, 2)))  # |r_o| = |w| s at every (slot, time)
+            d2, s = push
+            R = R.view(2, B, 3 * N)
+            r_o = torch.sqrt((d2 * s * s).sum(dim=(0, 2)))  # |r_o| = |w| s at every (slot, time)
             r_v = torch.sqrt((R[..., N:2 * N] ** 2).sum(dim=(0, 2)))
             r_a = torch.sqrt((R[..., 2 * N:] ** 2).sum(dim=(0, 2)))
             return r_o, r_v, r_a
 
-        # Initialisation from c_bar: alpha, d (the targets), lambda = 0. Targets = weight * states - R,
-        # i.e. sum_j b_oj = m x - sum_j r_oj for the obstacles, v - r_v, acc - r_a.
-        R, xva, push = residuals(c_bar)
-        lam = torch.zeros_like(c_bar)  # (2, B, n) multipliers
+        # Initialisation from c_bar: alpha, d (the targets), lambda = 0. The c-update's right-hand side is
+        # c_bar + lam + rho (targets @ M) with targets = W xva - R (sum_j b_oj = m x - sum_j r_oj for the
+        # obstacles, v - r_v, acc - r_a) and rho (W xva) @ M = c_prev G_m, folded into H_m = G_m K_m.
+        const = lin(lin(torch.zeros_like(c_bar), c_bar, K), b_eq, E)  # (2B, n): the unchanging part
+        R, push = residuals(c_bar)
+        Z = R @ M  # (2B, n)
+        lam = torch.zeros_like(c_bar)  # (2B, n) multipliers
+        c = c_bar
         history = []
         for it in range(cfg.iterations):
-            rhs_c = c_bar + lam + rho * ((xva * weight - R) @ M)  # (2, B, n) = -q
-            rhs = torch.cat([rhs_c, b_eq], dim=2)  # (2, B, n+E)
-            c = (rhs[:, :, None, :] @ K_t).squeeze(2)[..., :n]  # (2, B, n) the c-update
-            R, xva, push = residuals(c)  # the alpha/d update
-            lam = lam - rho * (R @ M)  # the multiplier update
-            if track_history or it == cfg.iterations - 1:
+            c = lin(lin(const, torch.add(lam, Z, alpha=-rho), K), c, H)  # (2B, n) the c-update
+            R, push = residuals(c)  # the alpha/d update
+            Z = R @ M
+            lam = torch.add(lam, Z, alpha=-rho)  # the multiplier update
+            if track_history:
                 history.append(sum(residual_norms(R, push)))
         r_o, r_v, r_a = residual_norms(R, push)
         info = {"obstacle": r_o, "velocity": r_v, "acceleration": r_a}
         if track_history:
             info["history"] = torch.stack(history)
-        return c.transpose(0, 1).contiguous(), history[-1], info
+        return c.view(2, B, n).transpose(0, 1).contiguous(), r_o + r_v + r_a, info
 
     def _validate(self, coeffs, init, obstacles, mask, radii, end):
         """Shapes, dtypes and finiteness; returns the inputs as batched tensors of coeffs' dtype."""
