@@ -13,9 +13,10 @@ import torch
 
 def _sq_dist(positions: torch.Tensor, obstacles_xy: torch.Tensor) -> torch.Tensor:
     """Squared distance of every waypoint to every obstacle at the same time: (B, O, N)."""
-    dx = positions[:, None, :, 0] - obstacles_xy[..., 0]  # (B, O, N)
-    dy = positions[:, None, :, 1] - obstacles_xy[..., 1]
-    return dx * dx + dy * dy
+    # x and y first and contiguous: torch on CPU is slow at elementwise work over a trailing axis of size 2.
+    p = positions.permute(2, 0, 1).contiguous()[:, :, None, :]  # (2, B, 1, N)
+    d = p - obstacles_xy.permute(3, 0, 1, 2).contiguous()  # (2, B, O, N)
+    return torch.square(d[0]).addcmul_(d[1], d[1])
 
 
 def _slot_radii(radii: torch.Tensor, robot_radius: float, like: torch.Tensor) -> torch.Tensor:
