@@ -97,6 +97,18 @@ class Observation:
         out.validate_finite()
         return out
 
+    def scaled(self, factor: float) -> "Observation":
+        """The same scene in a world whose lengths are multiplied by `factor` (> 0), over the same times: every
+        position, velocity and acceleration times `factor`, the heading (a unit vector) unchanged. Someone
+        walking at speed u sees in the scaled world a scene in which they walk at factor * u."""
+        if not (np.isfinite(factor) and factor > 0):
+            raise CrowdFMError(f"scale factor must be a positive finite number, got {factor!r}")
+        return Observation(
+            points=self.points * factor, points_mask=self.points_mask, peds=self.peds * factor,
+            peds_mask=self.peds_mask, heading=self.heading, subgoal=self.subgoal * factor, goal=self.goal * factor,
+            velocity=self.velocity * factor, acceleration=self.acceleration * factor,
+        )
+
     @classmethod
     def empty(cls, num_points: int = NUM_POINTS, num_peds: int = NUM_PEDS, goal=(5.0, 0.0), velocity=(0.0, 0.0)) -> "Observation":
         """An observation with no obstacles, goal straight ahead: handy for tests and examples."""

@@ -104,7 +104,7 @@ def hand_made_set() -> CandidateSet:
     return CandidateSet(
         observation={key: getattr(obs, key)[None] for key in OBS_KEYS},
         future=np.stack([TIMES, 0 * TIMES], 1)[None].astype(np.float32), speed=np.ones(1, np.float32),
-        v_max=np.ones(1, np.float32), candidates=cands[None].astype(np.float32), residual=np.zeros((1, K), np.float32),
+        scale=np.ones(1, np.float32), candidates=cands[None].astype(np.float32), residual=np.zeros((1, K), np.float32),
         ped_id=np.zeros(1, np.int64), frame=np.zeros(1, np.int64), source=np.array(["hand"]), scene=np.array(["hand"]),
     )
 

@@ -226,14 +226,21 @@ def test_errors_name_the_argument():
         FlowModelConfig.from_dict({"unet": {"widht": 3}})
 
 
-def test_closed_form_guidance_gradient_equals_autograd_for_batched_contexts():
-    inputs = {k: v.double() if v.is_floating_point() else v
-              for k, v in observation_batch([scene(), Observation.empty()]).items()}  # one scene, one empty
+@pytest.mark.parametrize("scenes", ["batched", "single", "single_empty"])
+def test_closed_form_guidance_gradient_equals_autograd(scenes):
+    """Batched contexts (masked slots at inf) and one context (only its active slots kept)."""
+    observations = {"batched": [scene(), Observation.empty()], "single": [scene()],
+                    "single_empty": [Observation.empty()]}[scenes]
+    inputs = {k: v.double() if v.is_floating_point() else v for k, v in observation_batch(observations).items()}
+    B = len(observations)
     guidance = CollisionGuidance(GuidanceConfig(d_safe=0.8), inputs)
     norm = Normalizer().double()
     norm.xi_mean.copy_(torch.as_tensor(DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0))))
     norm.xi_std.fill_(0.3)
-    z = torch.randn((2 * 5, 2, 11), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    z = torch.randn((B * 5, 2, 11), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
     closed, auto = guidance.gradient(z, norm, 5), guidance.gradient_autograd(z, norm, 5)
     torch.testing.assert_close(closed, auto, rtol=1e-9, atol=1e-12)
-    assert closed[:5].abs().sum() > 0 and closed[5:].abs().sum() == 0  # the empty scene pushes nothing
+    if scenes != "single_empty":
+        assert closed[:5].abs().sum() > 0  # the scene pushes
+    if scenes != "single":
+        assert closed[-5:].abs().sum() == 0  # the empty scene pushes nothing

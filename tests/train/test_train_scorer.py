@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crowdfm.data.human import human_samples
-from crowdfm.errors import CheckpointError, ConfigError, DataError
+from crowdfm.errors import CrowdFMError, CheckpointError, ConfigError, DataError
 from crowdfm.models.checkpoint import load_training_state, save_model
 from crowdfm.models.encoders import EncoderConfig
 from crowdfm.models.flow import FlowModel, FlowModelConfig
@@ -85,7 +85,7 @@ def synthetic_set(n: int, k: int = K, seed: int = 0) -> CandidateSet:
     return CandidateSet(
         observation={key: np.stack([getattr(o, key) for o in obs]) for key in OBS_KEYS},
         future=(v0[:, None, :] * DEFAULT_BASIS.times[:, None]).astype(np.float32),
-        speed=np.linalg.norm(v0, axis=1).astype(np.float32), v_max=np.ones(n, np.float32),
+        speed=np.linalg.norm(v0, axis=1).astype(np.float32), scale=np.ones(n, np.float32),
         candidates=cands.astype(np.float32), residual=rng.uniform(0, 0.5, (n, k)).astype(np.float32),
         ped_id=np.arange(n), frame=np.zeros(n, np.int64), source=np.array(["toy"] * n), scene=np.array(["toy"] * n),
     )
@@ -105,26 +105,45 @@ def test_label_is_the_argmin_of_the_path_distance(b, k, seed):
 
 
 # ---------------------------------------------------------------------------------------------- candidates
-def test_candidate_config_validation_and_speed_bound():
+def test_candidate_config_validation_and_world_scale():
     with pytest.raises(ConfigError, match="num_candidates"):
         CandidateConfig(num_candidates=0)
-    with pytest.raises(ConfigError, match="speed_margin"):
-        CandidateConfig(speed_margin=float("nan"))
+    with pytest.raises(ConfigError, match="speed_reference"):
+        CandidateConfig(speed_reference=float("nan"))
+    with pytest.raises(ConfigError, match="scale_range"):
+        CandidateConfig(scale_range=(2.0, 1.0))
     with pytest.raises(ConfigError, match="min_speed"):
         CandidateConfig(min_speed=-1.0)
-    cfg = CandidateConfig()
-    assert cfg.v_max(0.5) == 1.0 and cfg.v_max(1.5) == pytest.approx(1.8)
+    cfg = CandidateConfig()  # the person walks at 1 m/s in the scaled world, s within (0.4, 2)
+    assert cfg.scale(1.0) == 1.0 and cfg.scale(1.6) == pytest.approx(0.625) and cfg.scale(0.8) == pytest.approx(1.25)
+    assert cfg.scale(5.0) == 0.4 and cfg.scale(0.1) == 2.0 and cfg.scale(0.0) == 2.0
 
 
-def test_candidates_are_the_planners_at_robot_speed(flow, flow_dir, tmp_path):
-    """For a person slow enough that the speed bound stays at the robot's 1 m/s, a sample's candidates are
-    exactly what `crowdfm-cost` computes for the same observation and noise seed."""
-    path = walkers(tmp_path / "w.txt", speeds=(0.7,))
+def test_observation_scaling_is_a_similarity():
+    obs = Observation.empty(goal=(4.0, 3.0), velocity=(1.2, 0.1))
+    obs.points[0], obs.points_mask[0] = (1.0, 2.0), True
+    obs.peds[0], obs.peds_mask[0] = (3.0, -1.0, 0.5, 0.2), True
+    big = obs.scaled(2.0)
+    np.testing.assert_allclose(big.points[0], [2.0, 4.0])
+    np.testing.assert_allclose(big.peds[0], [6.0, -2.0, 1.0, 0.4])
+    np.testing.assert_allclose(big.goal, [8.0, 6.0])
+    np.testing.assert_allclose(big.velocity, [2.4, 0.2])
+    np.testing.assert_allclose(big.heading, obs.heading)  # a direction
+    with pytest.raises(CrowdFMError, match="scale factor"):
+        obs.scaled(0.0)
+
+
+def test_candidates_are_the_planners(flow, flow_dir, tmp_path):
+    """A sample's candidates are exactly what `crowdfm-cost` computes for the same (scaled) observation and
+    noise seed: the whole planner runs in the scaled world."""
+    path = walkers(tmp_path / "w.txt", speeds=(1.4,))
     s = next(iter(human_samples(path, config=HUMAN)))
     config = CandidateConfig(num_candidates=K, flow_steps=3)
-    xi, residual, v_max = _candidates_of(flow[0], s.observation, s.speed, config, torch.Generator().manual_seed(3))
-    assert v_max == 1.0 and xi.shape == (K, 2, 11) and residual.shape == (K,)
-    plan = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=K, steps=3, seed=3)).plan(s.observation)
+    scaled = s.observation.scaled(config.scale(np.linalg.norm(s.observation.velocity)))
+    assert np.linalg.norm(scaled.velocity) == pytest.approx(1.0, rel=1e-5)
+    xi, residual = _candidates_of(flow[0], scaled, config, torch.Generator().manual_seed(3))
+    assert xi.shape == (K, 2, 11) and residual.shape == (K,)
+    plan = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=K, steps=3, seed=3)).plan(scaled)
     np.testing.assert_allclose(xi, plan.candidates, atol=1e-6)
 
 
@@ -134,7 +153,8 @@ def test_generation_caches_resumes_and_does_not_depend_on_chunking(flow, tmp_pat
     expected = len(list(human_samples(path, FAST.stride, FAST.min_speed, HUMAN)))
     assert len(whole) == expected > 10
     assert whole.candidates.shape == (expected, K, 2, 11) and whole.residual.shape == (expected, K)
-    np.testing.assert_allclose(whole.v_max, np.maximum(1.0, 1.2 * whole.speed), rtol=1e-6)
+    speeds = np.linalg.norm(whole.observation["velocity"], axis=1) / whole.scale  # current speeds, real world
+    np.testing.assert_allclose(whole.scale, [FAST.scale(u) for u in speeds], rtol=1e-5)
     starts = DEFAULT_BASIS.positions(whole.candidates)[:, :, 0]  # (S, K, 2) the projection pins the start
     np.testing.assert_allclose(starts, 0.0, atol=1e-4)
 
@@ -165,10 +185,12 @@ def test_generation_caches_resumes_and_does_not_depend_on_chunking(flow, tmp_pat
     assert len(list((tmp_path / "killed").iterdir())) == 2
 
 
-def test_faster_person_gets_a_higher_speed_bound_and_no_sample_file_gives_none(flow, tmp_path):
+def test_a_faster_person_is_matched_by_a_smaller_world_and_no_sample_file_gives_none(flow, tmp_path):
+    """Someone walking at 2 m/s: the world is halved, so the candidates (scaled back) are about 2 m/s fast."""
     path = walkers(tmp_path / "w.txt", speeds=(2.0,))
     cands = generate_candidates(path, *flow, FAST, tmp_path / "cache", progress=False)
-    np.testing.assert_allclose(cands.v_max, 2.4, rtol=1e-4)
+    np.testing.assert_allclose(cands.scale, 0.5, rtol=1e-2)
+    np.testing.assert_allclose(np.linalg.norm(cands.future[:, -1], axis=1) / DEFAULT_BASIS.horizon, 1.0, rtol=2e-2)
     slow = walkers(tmp_path / "slow.txt", speeds=(0.1,))
     assert generate_candidates(slow, *flow, FAST, tmp_path / "cache", progress=False) is None  # all below min_speed
 

@@ -13,10 +13,10 @@ location, `crowdfm.data.human.scene_name`) we report the mean over its samples o
 
 Scorer and cost choose as the `crowdfm` planners do: collision-free candidates first (against every point and
 pedestrian predicted at constant velocity, robot radius and tolerance of the default `CEMConfig`), then by
-score. The cost function is the planner's, unchanged: its reference line is `CEMConfig.desired_speed` (1 m/s)
-times the horizon long, so it favours robot-speed candidates even for faster people; the scorer learns the
-speed from the ego velocity. Every selector picks from the same cached candidate sets (`crowdfm.train.scorer`: the flow, guidance,
-and the projection at the person's speed bound), so the comparison is fair.
+score. Candidates, the cost function and the scorer all work in each sample's speed-scaled world, in which the
+person walks at the robot's speed (`crowdfm.train.scorer`, "Human speed"): the cost function is the planner's,
+unchanged, and so is its reference speed there. Every selector picks from the same cached candidate sets (the
+flow, guidance and projection), so the comparison is fair; distances are reported in metres of the real world.
 
 Scorer: `--leave-one-out` trains one scorer per scene on the other scenes (in OUT/loo/SCENE, with `loo_steps`
 steps) and measures it on that scene only, never tuning on the scene reported. Otherwise `--checkpoint DIR`,
@@ -97,6 +97,7 @@ def scene_hlp(cands: CandidateSet, scorer: Scorer, cem: CEMPlanner) -> dict:
     """One scene's row: samples and the mean HLP of each selector (see the module docstring)."""
     dist = np.concatenate([hlp_distance(DEFAULT_BASIS.positions(cands.candidates[i:i + 256]), cands.future[i:i + 256, None])
                            for i in range(0, len(cands), 256)])  # (S, K), in slices: paths are (S, K, N, 2)
+    dist = dist / cands.scale[:, None]  # the cache holds scaled worlds: metres of the real one
     J, free = cost_and_free(cands, cem)
     picks = {"scorer": choose(-scorer_logits(scorer, cands), free), "cost": choose(J, free)}
     rows = np.arange(len(cands))
@@ -105,7 +106,7 @@ def scene_hlp(cands: CandidateSet, scorer: Scorer, cem: CEMPlanner) -> dict:
         "samples": len(cands),
         "scorer": float(dist[rows, picks["scorer"]].mean()),
         "cost": float(dist[rows, picks["cost"]].mean()),
-        "constant_velocity": float(hlp_distance(constant, cands.future).mean()),
+        "constant_velocity": float((hlp_distance(constant, cands.future) / cands.scale).mean()),
         "best_of_k": float(dist.min(axis=1).mean()),
     }
 
@@ -124,7 +125,7 @@ def hlp(
     num_candidates: int = 64,
     stride: int = 5,
     min_speed: float = 0.2,
-    speed_margin: float = 1.2,
+    speed_reference: float = 1.0,
     val_fraction: float = 0.1,
     seed: int = 0,
     progress: bool = True,
@@ -146,7 +147,7 @@ def hlp(
         num_candidates: K, candidates per sample.
         stride: keep every stride-th frame step of each file.
         min_speed: leave out people slower than this over the horizon (m/s).
-        speed_margin: the projection's speed bound is max(1.0, speed_margin * the person's speed).
+        speed_reference: each sample is made in a world scaled so that the person walks at this speed (m/s).
         val_fraction: leave-one-out: fraction of the training scenes' people held out for validation.
         seed: seed of the candidates' noise and of the leave-one-out training.
         progress: show progress bars.
@@ -157,7 +158,7 @@ def hlp(
     out_dir = Path(out)
     flow_model, fingerprint = load_flow(flow)
     candidates = CandidateConfig(num_candidates=num_candidates, stride=stride, min_speed=min_speed,
-                                 speed_margin=speed_margin, seed=seed)
+                                 speed_reference=speed_reference, seed=seed)
     cands = load_candidates(tuple(human), flow_model, fingerprint, candidates, cache or out_dir / "cache", progress)
     scenes = list(dict.fromkeys(cands.scene.tolist()))  # in file order
     cem = CEMPlanner(CEMConfig())
@@ -187,6 +188,7 @@ def hlp(
         "flow": fingerprint, "scorer": "leave-one-out" if leave_one_out else str(checkpoint or WEIGHTS_DIR / "scorer"),
         "files": [Path(p).stem for p in human], "candidates": asdict(candidates),
         "selection": "collision-free first, then by score (as the crowdfm planners)"}}
+    result = json.loads(json.dumps(result))  # what hlp.json holds (tuples as lists)
     atomic_write(out_dir / "hlp.json", lambda p: p.write_text(json.dumps(result, indent=2) + "\n"))
     plot_hlp(table, out_dir / "hlp.png")
     return result

@@ -177,6 +177,15 @@ class CollisionGuidance:
         times = torch.as_tensor(basis.times, dtype=points.dtype, device=points.device)
         self.obstacles = predict(states, times)  # (B, O, N, 2)
         self.mask = torch.cat([inputs["points_mask"][:, : config.max_points], inputs["peds_mask"]], dim=1)  # (B, O)
+        # For `gradient`: x/y leading and contiguous (CPU elementwise work is slow over a trailing axis of 2);
+        # with one observation (a planning cycle) only the active slots are kept, else masked ones are at inf.
+        if self.mask.shape[0] == 1:
+            active = self.obstacles[:, self.mask[0]]  # (1, O_active, N, 2)
+            self._obstacles_xy = active.permute(3, 0, 1, 2)[:, :, None].contiguous()  # (2, 1, 1, O', N)
+            self._masked = None
+        else:
+            self._obstacles_xy = self.obstacles.permute(3, 0, 1, 2)[:, :, None].contiguous()  # (2, B, 1, O, N)
+            self._masked = ~self.mask[:, None, :, None]  # (B, 1, O, 1)
 
     def cost(self, coeffs: torch.Tensor) -> torch.Tensor:
         """coeffs (B, K, 2, n+1) in metres -> L_collision (B, K)."""
@@ -197,14 +206,18 @@ class CollisionGuidance:
         Bernstein matrix to the coefficients and through the normaliser to z."""
         P = self.basis.torch_matrices(z.dtype, z.device)[0]  # (N, n+1)
         coeffs = normalizer.denormalize_xi(z)  # (B*K, 2, n+1)
-        pos = torch.einsum("nj,bdj->bnd", P, coeffs).unflatten(0, (-1, num_samples))  # (B, K, N, 2)
-        dx = pos[:, :, None, :, 0] - self.obstacles[:, None, ..., 0]  # (B, K, O, N)
-        dy = pos[:, :, None, :, 1] - self.obstacles[:, None, ..., 1]
-        d2 = (dx * dx + dy * dy).masked_fill(~self.mask[:, None, :, None], float("inf"))
+        batch, N = self.mask.shape[0], P.shape[0]
+        pos = (coeffs @ P.T).transpose(0, 1).reshape(2, batch, num_samples, N)  # (2, B, K, N)
+        if self._obstacles_xy.shape[3] == 0:  # no active obstacle: no hinge
+            return torch.zeros_like(z)
+        diff = pos[:, :, :, None, :] - self._obstacles_xy  # (2, B, K, O, N)
+        d2 = torch.square(diff[0]).addcmul_(diff[1], diff[1])  # (B, K, O, N)
+        if self._masked is not None:
+            d2.masked_fill_(self._masked, float("inf"))
         nearest, idx = d2.min(dim=2)  # (B, K, N)
-        g = torch.stack([dx.gather(2, idx[:, :, None]).squeeze(2), dy.gather(2, idx[:, :, None]).squeeze(2)], -1)
-        weight = (nearest < self.config.d_safe**2).to(z.dtype) * (-2.0 / P.shape[0])  # (B, K, N)
-        grad_c = torch.einsum("nj,bnd->bdj", P, (g * weight[..., None]).flatten(0, 1))  # (B*K, 2, n+1)
+        g = diff.gather(3, idx[None, :, :, None].expand(2, -1, -1, -1, -1)).squeeze(3)  # (2, B, K, N) p - o_nearest
+        weight = (nearest < self.config.d_safe**2).to(z.dtype) * (-2.0 / N)  # (B, K, N)
+        grad_c = ((g * weight).reshape(2, -1, N) @ P).transpose(0, 1)  # (B*K, 2, n+1)
         return grad_c * normalizer.xi_std
 
     def gradient_autograd(self, z: torch.Tensor, normalizer: Normalizer, num_samples: int) -> torch.Tensor:

@@ -14,13 +14,16 @@ the human file's bytes and every candidate setting, so a new flow or setting nev
 Each sample's noise comes from its own generator seeded by (seed, file, sample index): the candidates do
 not depend on chunking or on which other files are loaded.
 
-Human speed. People walk faster (~1.3 m/s, up to ~2.5 m/s in ETH) than the robot's v_max = 1.0 m/s. The
-flow was trained on robot-speed data and is used as it is; only the projection's speed bound is raised per
-sample to v_max = max(min_v_max, speed_margin * speed), speed being the person's mean speed over the
-horizon, so that a human-speed candidate is not pulled back to robot speed. Everything else (guidance,
-obstacle radii, a_max) is the robot's. The comparison between selectors is fair because every selector
-(scorer, cost function, and the best-of-K floor) picks from the very same cached candidate sets; how
-reachable the human paths are with this flow shows in the best-of-K floor that `crowdfm hlp` reports.
+Human speed. People walk faster (~1.3 m/s, up to ~2.5 m/s in ETH) than the robot (the expert data cruise at
+`CEMConfig.desired_speed` = 1 m/s, v_max = 1 m/s), and some walk slower. Each sample is therefore made in a
+world scaled by s = clip(speed_reference / u, *scale_range), u being the person's *current* speed (what a
+planner could know; the future is never used): there the person walks at the robot's speed, and the whole
+`crowdfm` pipeline runs unchanged in it: the flow, its guidance, the projection with the robot's bounds, and
+later the cost function and the scorer. This is a planner configured at the person's speed (every length of
+the robot's configuration scaled by 1/s) with the flow seeing the robot-speed world it was trained on. The
+cache stores the scaled world (observation, future, candidates) and s; HLP distances are reported in metres of
+the real world (scaled distance / s). Every selector (scorer, cost function, the best-of-K floor) picks from the
+very same cached candidate sets, so the comparison between them is fair.
 
 Training. Label = the candidate closest to the human future (mean distance over the N sample times);
 loss = cross-entropy + lam * softmax-weighted residual (`crowdfm.models.scorer.scorer_loss`). Validation
@@ -64,12 +67,12 @@ from crowdfm.trajectory import DEFAULT_BASIS
 
 CHUNK = 128
 """samples per cache file"""
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 """bumped when the cache layout or the generation procedure changes"""
 HUMAN = HumanConfig()
 """how human samples are made (the data module's defaults)"""
 OBS_KEYS = tuple(f.name for f in fields(Observation))
-_ROW_KEYS = ("future", "speed", "v_max", "candidates", "residual", "ped_id", "frame", "source", "scene")
+_ROW_KEYS = ("future", "speed", "scale", "candidates", "residual", "ped_id", "frame", "source", "scene")
 
 
 # ---------------------------------------------------------------------------------------------- candidates
@@ -84,11 +87,11 @@ class CandidateConfig:
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     """collision guidance of the sampler (the planner's default)"""
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
-    """the projection; its v_max is replaced per sample (see `v_max`)"""
-    min_v_max: float = 1.0
-    """lowest speed bound of the projection, m/s (the robot's v_max)"""
-    speed_margin: float = 1.2
-    """the projection's speed bound is speed_margin times the person's mean speed over the horizon"""
+    """the projection (the robot's, applied in the speed-scaled world)"""
+    speed_reference: float = 1.0
+    """the speed the person walks at in the scaled world, m/s: the robot's cruising speed"""
+    scale_range: tuple[float, float] = (0.4, 2.0)
+    """bounds of the scale s = speed_reference / current speed (people at 0.5 .. 2.5 m/s are matched exactly)"""
     stride: int = 5
     """keep every stride-th frame step of each file (consecutive samples overlap by 12 of 13 future frames)"""
     min_speed: float = 0.2
@@ -101,18 +104,22 @@ class CandidateConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ConfigError(f"CandidateConfig.{name} must be an integer >= 1, got {v!r}")
-        for name in ("min_v_max", "speed_margin"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"CandidateConfig.{name} must be a positive finite number, got {v!r}")
+        if not (math.isfinite(self.speed_reference) and self.speed_reference > 0):
+            raise ConfigError(f"CandidateConfig.speed_reference must be a positive finite number, got {self.speed_reference!r}")
+        lo, hi = self.scale_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ConfigError(f"CandidateConfig.scale_range must be (low, high) with 0 < low <= high, got {self.scale_range!r}")
         if not (math.isfinite(self.min_speed) and self.min_speed >= 0):
             raise ConfigError(f"CandidateConfig.min_speed must be a finite number >= 0, got {self.min_speed!r}")
         if not isinstance(self.seed, int):
             raise ConfigError(f"CandidateConfig.seed must be an integer, got {self.seed!r}")
 
-    def v_max(self, speed: float) -> float:
-        """The projection's speed bound for a person whose mean speed over the horizon is `speed` (m/s)."""
-        return max(self.min_v_max, self.speed_margin * float(speed))
+    def scale(self, current_speed: float) -> float:
+        """The world's scale s for a person now walking at `current_speed` (m/s): s * speed = speed_reference,
+        clipped to scale_range (a person standing still gets the largest scale)."""
+        lo, hi = self.scale_range
+        u = float(current_speed)
+        return hi if u <= 0 else float(np.clip(self.speed_reference / u, lo, hi))
 
 
 @dataclass
@@ -120,13 +127,13 @@ class CandidateSet:
     """S human samples with their K refined candidates: everything the selectors and the HLP need."""
 
     observation: dict[str, np.ndarray]
-    """the `Observation` fields stacked over samples: points (S, N_pts, 2), points_mask (S, N_pts), ..."""
+    """the `Observation` fields stacked over samples, scaled world: points (S, N_pts, 2), points_mask, ..."""
     future: np.ndarray
-    """(S, N, 2) float32 what the person did at the basis times, ego frame"""
+    """(S, N, 2) float32 what the person did at the basis times, ego frame, scaled world"""
     speed: np.ndarray
-    """(S,) the person's mean speed over the horizon, m/s"""
-    v_max: np.ndarray
-    """(S,) the projection's speed bound used for the sample, m/s"""
+    """(S,) the person's mean speed over the horizon, m/s (real world)"""
+    scale: np.ndarray
+    """(S,) the sample's world scale s: observation, future and candidates are stored scaled by it"""
     candidates: np.ndarray
     """(S, K, 2, n+1) float32 refined candidates, ego frame, metres"""
     residual: np.ndarray
@@ -196,20 +203,20 @@ def _cache_key(path: Path, fingerprint: str, config: CandidateConfig) -> str:
 
 
 @torch.no_grad()
-def _candidates_of(flow: FlowModel, obs: Observation, speed: float, config: CandidateConfig,
-                   generator: torch.Generator) -> tuple[np.ndarray, np.ndarray, float]:
-    """One sample's refined candidates (K, 2, n+1), residuals (K,) and the speed bound used."""
+def _candidates_of(flow: FlowModel, obs: Observation, config: CandidateConfig,
+                   generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One sample's refined candidates (K, 2, n+1) and residuals (K,), made as the `crowdfm` planner makes
+    them, in the world of `obs` (the caller scales it)."""
     obs = obs.sanitized()
     inputs = observation_batch([obs])
     guidance = CollisionGuidance(config.guidance, inputs) if config.guidance.scale > 0 else None
     xi = sample(flow, flow.encode(inputs), config.num_candidates, steps=config.flow_steps, generator=generator,
                 guidance=guidance)[0]  # (K, 2, n+1)
-    v_max = config.v_max(speed)
-    pcfg = replace(config.projection, v_max=v_max)
+    pcfg = config.projection
     obstacles = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic, pcfg.point_radius, pcfg.ped_radius)
     init = torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
     xi, residual, _ = Projection(pcfg).project(xi, init, obstacles.states, obstacles.mask, obstacles.radii)
-    return xi.numpy(), residual.numpy(), v_max
+    return xi.numpy(), residual.numpy()
 
 
 def _sample_generator(config: CandidateConfig, stem: str, index: int) -> torch.Generator:
@@ -218,14 +225,16 @@ def _sample_generator(config: CandidateConfig, stem: str, index: int) -> torch.G
 
 
 def _chunk(flow: FlowModel, samples: list, first: int, stem: str, config: CandidateConfig) -> CandidateSet:
-    """CandidateSet of consecutive human samples whose first has index `first` in its file."""
-    made = [_candidates_of(flow, s.observation, s.speed, config, _sample_generator(config, stem, first + i))
-            for i, s in enumerate(samples)]
+    """CandidateSet (scaled worlds) of consecutive human samples whose first has index `first` in its file."""
+    scales = [config.scale(np.linalg.norm(s.observation.velocity)) for s in samples]
+    observations = [s.observation.scaled(k) for s, k in zip(samples, scales)]
+    made = [_candidates_of(flow, obs, config, _sample_generator(config, stem, first + i))
+            for i, obs in enumerate(observations)]
     return CandidateSet(
-        observation={k: np.stack([getattr(s.observation, k) for s in samples]) for k in OBS_KEYS},
-        future=np.stack([s.future for s in samples]).astype(np.float32),
+        observation={k: np.stack([getattr(o, k) for o in observations]) for k in OBS_KEYS},
+        future=np.stack([s.future * k for s, k in zip(samples, scales)]).astype(np.float32),
         speed=np.array([s.speed for s in samples], np.float32),
-        v_max=np.array([m[2] for m in made], np.float32),
+        scale=np.array(scales, np.float32),
         candidates=np.stack([m[0] for m in made]).astype(np.float32),
         residual=np.stack([m[1] for m in made]).astype(np.float32),
         ped_id=np.array([s.ped_id for s in samples], np.int64),
@@ -362,13 +371,13 @@ def _batch(cands: CandidateSet, idx) -> tuple[dict, torch.Tensor, torch.Tensor, 
 
 def path_distance(paths: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
     """HLP of each candidate: mean over the N times of ||P_k(t) - P_h(t)||; paths (B, K, N, 2), future (B, N, 2)
-    -> (B, K) metres."""
+    -> (B, K) in the inputs' units (a CandidateSet's are scaled: divide by its `scale` for metres)."""
     return (paths - future[:, None]).norm(dim=-1).mean(dim=-1)
 
 
 @torch.no_grad()
 def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 128) -> dict:
-    """Mean loss, accuracy (the top logit is the label), HLP of the top logit and the best-of-K HLP."""
+    """Mean loss, accuracy (the top logit is the label), HLP of the top logit and the best-of-K HLP (metres)."""
     was_training = scorer.training
     scorer.eval()
     sums = {"loss": 0.0, "accuracy": 0.0, "hlp": 0.0, "best_of_k": 0.0}
@@ -377,7 +386,7 @@ def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 
         inputs, xi, residual, future = _batch(cands, idx)
         logits = scorer(inputs, xi)  # (B, K)
         paths = DEFAULT_BASIS.positions_torch(xi)  # (B, K, N, 2)
-        dist = path_distance(paths, future)
+        dist = path_distance(paths, future) / torch.as_tensor(cands.scale[idx])[:, None]  # (B, K) metres
         top = logits.argmax(dim=1)
         sums["loss"] += float(scorer_loss(logits, paths, future, residual, lam)) * len(idx)
         sums["accuracy"] += float((top == closest_candidate(paths, future)).sum())
@@ -517,7 +526,7 @@ def train_scorer(
     num_candidates: int = 64,
     stride: int = 5,
     min_speed: float = 0.2,
-    speed_margin: float = 1.2,
+    speed_reference: float = 1.0,
     exclude_scene: str | None = None,
     val_fraction: float = 0.1,
     val_every: int = 250,
@@ -544,7 +553,7 @@ def train_scorer(
         num_candidates: K, candidates per sample.
         stride: keep every stride-th frame step of each file.
         min_speed: leave out people slower than this over the horizon (m/s).
-        speed_margin: the projection's speed bound is max(1.0, speed_margin * the person's speed).
+        speed_reference: each sample is made in a world scaled so that the person walks at this speed (m/s).
         exclude_scene: leave out the files of this scene (eth, hotel, zara, univ), e.g. to test on it.
         val_fraction: fraction of the people held out for validation.
         val_every: steps between validations.
@@ -564,7 +573,7 @@ def train_scorer(
                                lam=lam, val_every=val_every, ckpt_every=ckpt_every, init_from_flow=init_from_flow,
                                seed=seed, progress=progress, model=copy.deepcopy(model))
     candidates = CandidateConfig(num_candidates=num_candidates, stride=stride, min_speed=min_speed,
-                                 speed_margin=speed_margin, seed=seed)
+                                 speed_reference=speed_reference, seed=seed)
     flow_model, fingerprint = load_flow(flow)
     cands = load_candidates(files, flow_model, fingerprint, candidates, cache or Path(out) / "cache", progress)
     train, val = split_by_person(cands, val_fraction)
