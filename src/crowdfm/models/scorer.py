@@ -137,6 +137,7 @@ class Scorer(nn.Module):
         traj = self.trajectory(self.normalizer.normalize_xi(xi)) + self.modality[0]  # (B, K, D)
         ctx = self.context_proj(context) + self.modality[1:]  # (B, T, D)
         ignore = torch.cat([~candidates_mask, torch.zeros(b, ctx.shape[1], dtype=torch.bool, device=ctx.device)], 1)
+        ignore = None if bool(candidates_mask.all()) else ignore  # no padding: let torch take its fused path
         out = self.fusion(torch.cat([traj, ctx], dim=1), src_key_padding_mask=ignore)  # (B, K+T, D)
         logits = self.head(out[:, :k]).squeeze(-1)  # (B, K)
         return logits.masked_fill(~candidates_mask, float("-inf"))
