@@ -1,7 +1,8 @@
 """Projection and `cem` cycle timings on this CPU: python bench/bench_projection.py [--repeats R] [--threads T]
 
 Projection: B candidates (64 / 256 / 1000), 13 iterations, 30 obstacles (20 points + 10 moving pedestrians),
-50 time samples, float32, torch.set_num_threads(T) (default 2). CEM: one planning cycle (warm, after 2 warm-up cycles) in a
+50 time samples, float32, torch.set_num_threads(T) (default 1: what `crowdfm run` workers use; on 2 cores
+1 thread is faster than 2 at B = 64, slower at B = 1000). CEM: one planning cycle (warm, after 2 warm-up cycles) in a
 crowded scene with PRIEST's sizes (200 samples, 80 elites, 12 iterations) and with the default and fast presets.
 Prints medians and ratios; writes bench/results/bench_projection.json.
 """
@@ -50,7 +51,7 @@ def crowded_observation(rng: np.random.Generator) -> Observation:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)

@@ -1,6 +1,6 @@
 """Golden outputs of the shipped flow weights: a refactor that changes what the shipped model samples for a fixed
 seed fails here. After deliberately retraining the weights, regenerate the numbers with the snippet in
-`golden_endpoints` (and say so in the commit)."""
+`golden_endpoints` / `golden_logits` (and say so in the commit)."""
 
 import numpy as np
 import pytest
@@ -10,11 +10,13 @@ from crowdfm.models.checkpoint import load_model
 from crowdfm.models.flow import CollisionGuidance, GuidanceConfig, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
-from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW
+from crowdfm.models.scorer_checkpoint import load_scorer
+from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW, SHIPPED_SCORER
+from crowdfm.trajectory import DEFAULT_BASIS
 
 GOLDEN = {  # guidance scale -> end points (K=4, 2) of the samples for generator seed 0
-    0.0: [[2.15975, 0.24178], [3.40174, 0.58519], [2.97359, 0.57047], [4.71428, 0.71224]],
-    100.0: [[2.73257, -0.00325], [3.36850, 0.64171], [3.26872, 0.63224], [4.67891, 0.71756]],
+    0.0: [[2.07779, 0.26840], [3.22116, 0.60634], [2.76768, 0.62164], [4.69749, 0.90290]],
+    100.0: [[3.02105, 0.10732], [3.35229, 0.62151], [3.26129, 0.70644], [4.70597, 0.84564]],
 }
 
 
@@ -34,6 +36,25 @@ def golden_endpoints(scale: float) -> np.ndarray:
 @pytest.mark.parametrize("scale", sorted(GOLDEN))
 def test_shipped_flow_samples_are_pinned(scale):
     np.testing.assert_allclose(golden_endpoints(scale), GOLDEN[scale], atol=2e-3)
+
+
+SCORER_GOLDEN = [-3.1493, -8.6938, -11.0857, -0.0035]  # logits of the shipped scorer for the 4 candidates of `golden_logits`
+
+
+def golden_logits() -> np.ndarray:
+    """The shipped scorer on a fixed scene: 4 straight candidates (ahead, into a pedestrian's path, left, short)."""
+    obs = Observation.empty(goal=(6.0, 0.0), velocity=(0.8, 0.0))
+    obs.peds[0] = [3.0, 1.5, 0.0, -0.6]
+    obs.peds_mask[0] = True
+    ends = [(4.0, 0.0), (4.0, 1.0), (3.0, 2.5), (1.5, 0.0)]
+    candidates = np.stack([DEFAULT_BASIS.straight_line((0.0, 0.0), e) for e in ends])[None]  # (1, 4, 2, 11)
+    scorer = load_scorer(SHIPPED_SCORER)
+    with torch.no_grad():
+        return scorer(observation_batch([obs]), torch.as_tensor(candidates, dtype=torch.float32))[0].numpy()
+
+
+def test_shipped_scorer_logits_are_pinned():
+    np.testing.assert_allclose(golden_logits(), SCORER_GOLDEN, atol=2e-3)
 
 
 def test_shipped_weights_are_small_and_load_through_the_planner():
