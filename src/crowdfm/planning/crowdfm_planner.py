@@ -134,12 +134,11 @@ class CrowdFMPlanner:
         cost_obs = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
         times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
         cost_obstacles = (cost_obs.predict(times)[None], cost_obs.mask[None], cost_obs.radii)
-        ref_end = self.selector.reference_end(obs)
-        reference = torch.stack([torch.zeros(2), ref_end])
         free, clearance = self.selector.collision_free(xi, cost_obstacles)
         if self.scorer is not None:
             rank = -self.scorer(inputs, xi[None], None)[0]  # (K,) minus the logits
         else:
+            reference = torch.stack([torch.zeros(2), self.selector.reference_end(obs)])  # (2, 2) the reference line
             rank = self.selector.score(xi, residual, reference, cost_obstacles)  # (K,) J
         order = torch.argsort(rank, stable=True)
         order = order[torch.argsort((~free[order]).to(torch.int8), stable=True)]  # collision-free first

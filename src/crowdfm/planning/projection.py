@@ -121,8 +121,10 @@ class Projection:
         if key not in self._cache:
             as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
             b = self.basis
-            M = np.concatenate([b.P, b.Pdot, b.Pddot])  # (3N, n): positions, velocities, accelerations
-            self._cache[key] = tuple(as_t(x) for x in self._linear) + (as_t(M), as_t(b.times))
+            MT = as_t(np.concatenate([b.P, b.Pdot, b.Pddot]).T.copy())  # (n, 3N): positions, velocities, accs
+            N, cfg = b.num_samples, self.config
+            bound = as_t(np.r_[np.full(N, cfg.v_max), np.full(N, cfg.a_max)])  # (2N,) speed, then acc bounds
+            self._cache[key] = tuple(as_t(x) for x in self._linear) + (MT, as_t(b.times), bound)
         return self._cache[key]
 
     @torch.no_grad()
@@ -164,7 +166,8 @@ class Projection:
         iteration, so it is off on the first try)."""
         cfg = self.config
         dtype, device = coeffs.dtype, coeffs.device
-        K_all, E_all, H_all, M, times = self._tensors(dtype, device)
+        K_all, E_all, H_all, MT, times, bound = self._tensors(dtype, device)
+        M = MT.T  # (3N, n) as a transposed view: R @ M runs ~1.5x faster on CPU than with M contiguous
         B, n = coeffs.shape[0], coeffs.shape[2]
         N = times.shape[0]
         rho = cfg.rho
@@ -188,7 +191,6 @@ class Projection:
         if shared:
             o_lin = obstacles[0].T.contiguous()  # (4, O): position and velocity of each slot at t = 0
         one = torch.ones((), dtype=dtype, device=device)
-        bound = torch.cat([torch.full((N,), cfg.v_max), torch.full((N,), cfg.a_max)]).to(dtype=dtype, device=device)
 
         count = mask.sum(dim=1).expand(B)  # (B,) active slots per sample: it selects the linear maps
         if bool((count == count[0]).all()):  # the same maps for the batch: plain matmuls over (2B, k)
@@ -204,8 +206,6 @@ class Projection:
             b_eq = torch.cat([b_eq, end.expand(B, -1)[:, None, :]], dim=1)  # (B, 4, 2) and the end point
         b_eq = b_eq.permute(2, 0, 1).reshape(2 * B, -1)  # (2B, E)
         c_bar = coeffs.transpose(0, 1).reshape(2 * B, n)  # (2B, n): rows x of every sample, then y
-        MT = M.T.contiguous()  # (n, 3N)
-        M = MT.T  # (3N, n) as a transposed view: R @ M runs ~1.5x faster on CPU than with M contiguous
         a = a.expand(O, B, N).contiguous()  # (O, B, N): a same-shape operand takes torch's vectorised path (3x)
 
         def residuals(c):
