@@ -18,6 +18,13 @@ NUM_PEDS = 10
 """default number of tracked pedestrians (the nearest)"""
 
 
+MIRROR_SIGNS = {
+    "points": np.array([1, -1], np.float32), "peds": np.array([1, -1, 1, -1], np.float32),
+    **{name: np.array([1, -1], np.float32) for name in ("heading", "subgoal", "goal", "velocity", "acceleration")},
+}
+"""per field, the factor over its last axis that reflects it across the ego x axis (masks are unchanged)"""
+
+
 @dataclass
 class Observation:
     points: np.ndarray
@@ -108,6 +115,12 @@ class Observation:
             peds_mask=self.peds_mask, heading=self.heading, subgoal=self.subgoal * factor, goal=self.goal * factor,
             velocity=self.velocity * factor, acceleration=self.acceleration * factor,
         )
+
+    def mirrored(self) -> "Observation":
+        """The same scene reflected across the ego x axis (y -> -y: left and right swapped): every field times
+        its `MIRROR_SIGNS` (a pedestrian's y and vy change sign; a unicycle's (v, 0) velocity is unchanged)."""
+        return Observation(**{f.name: getattr(self, f.name) * MIRROR_SIGNS[f.name] if f.name in MIRROR_SIGNS
+                              else getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def empty(cls, num_points: int = NUM_POINTS, num_peds: int = NUM_PEDS, goal=(5.0, 0.0), velocity=(0.0, 0.0)) -> "Observation":

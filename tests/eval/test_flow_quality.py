@@ -58,7 +58,8 @@ def test_greedy_modes_counts_well_separated_clusters(sizes, seed):
     positions = DEFAULT_BASIS.positions_torch(lines(rng.permutation(offsets)))
     distance = mean_waypoint_distance(positions, positions).numpy()
     assert greedy_modes(distance, 0.5) == len(sizes)
-    assert greedy_modes(distance, 1e-9) == len(offsets)  # every distinct trajectory is its own mode
+    # every distinct trajectory is its own mode (distinct in float32: two draws may round to one line)
+    assert greedy_modes(distance, 1e-9) == len(np.unique(offsets.astype(np.float32)))
     assert greedy_modes(distance, 100.0) == 1
 
 

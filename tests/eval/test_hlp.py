@@ -23,7 +23,7 @@ from crowdfm.models.scorer_checkpoint import load_scorer_meta, save_scorer
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
-from crowdfm.train.scorer import HUMAN, OBS_KEYS, CandidateSet
+from crowdfm.train.scorer import HUMAN, OBS_KEYS, CandidateSet, TrainScorerConfig, choosable, evaluate, fit_scorer
 from crowdfm.trajectory import DEFAULT_BASIS
 
 ENCODER = EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1)
@@ -112,16 +112,35 @@ def hand_made_set() -> CandidateSet:
 def test_scene_row_on_a_hand_made_case():
     cands = hand_made_set()
     cem = CEMPlanner(CEMConfig())
-    J, free = cost_and_free(cands, cem)
+    J, cands.free = cost_and_free(cands, cem)
+    free = cands.free
     assert free[0].tolist() == [True, True, True, False, True, True, True, True]  # the pedestrian at (2.5, 1)
     assert J[0].argmin() == 0  # the line on the reference is the cheapest
     # the scorer likes candidate 3 best (blocked), then 6: it gets 6, |offset| = 2.5 m
-    row = scene_hlp(cands, FixedLogits([0, 1, 2, 9, 0, 0, 5, 0]), cem)
+    row = scene_hlp(cands, FixedLogits([0, 1, 2, 9, 0, 0, 5, 0]), J)
     assert row == {"samples": 1, "scorer": pytest.approx(2.5), "cost": pytest.approx(0.0, abs=1e-6),
                    "constant_velocity": pytest.approx(0.0, abs=1e-6), "best_of_k": pytest.approx(0.0, abs=1e-6)}
     without_best = cands.subset(np.array([0]))
     without_best.candidates[0, 0, 1] += 5.0  # candidate 0 moved 5 m away: the floor becomes 1 m (candidates 2, 3)
-    assert scene_hlp(without_best, FixedLogits([0] * K), cem)["best_of_k"] == pytest.approx(1.0, abs=1e-5)
+    assert scene_hlp(without_best, FixedLogits([0] * K), J)["best_of_k"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_choose_free_trains_and_measures_the_planners_choice(tmp_path):
+    """choose_free: the loss and the validation choose among the collision-free candidates (the planners' rule),
+    the scorer still sees all K; without the masks it is an error naming the setting."""
+    cands = hand_made_set()
+    _, cands.free = cost_and_free(cands, CEMPlanner(CEMConfig()))
+    scorer = FixedLogits([0, 1, 2, 9, 0, 0, 5, 0])  # likes candidate 3 (blocked, 1 m off) best, then 6 (2.5 m)
+    free = evaluate(scorer, cands, lam=0.0, choose_free=True)
+    assert free["hlp"] == pytest.approx(2.5) and free["accuracy"] == 0.0 and free["best_of_k"] == pytest.approx(0, abs=1e-6)
+    plain = evaluate(scorer, cands, lam=0.0)
+    assert plain["hlp"] == pytest.approx(1.0)
+    cands.free[0, 0] = False  # the closest choosable one is now candidate 2 or 3 -> 3 is blocked: 2 (1 m)
+    assert evaluate(scorer, cands, lam=0.0, choose_free=True)["best_of_k"] == pytest.approx(1.0, abs=1e-5)
+    assert choosable(np.zeros((1, K), bool)).all()  # none collision-free: all may be chosen
+    cands.free = None
+    with pytest.raises(ConfigError, match="choose_free"):
+        fit_scorer(cands, None, tmp_path / "s", TrainScorerConfig(steps=1, choose_free=True, init_from_flow=False))
 
 
 # ---------------------------------------------------------------------------------------------- end to end
@@ -153,11 +172,14 @@ def test_leave_one_out_never_trains_on_the_scene_it_reports(flow_dir, tmp_path):
     files = (write_walkers(tmp_path / "biwi_eth_b.txt", (1.2, 0.8)), write_walkers(tmp_path / "crowds_zara_b.txt", (1.0, 1.5)))
     out = tmp_path / "hlp"
     result = hlp(human=tuple(map(str, files)), out=str(out), flow=str(flow_dir), leave_one_out=True, loo_steps=2,
-                 batch_size=4, num_candidates=K, stride=4, val_fraction=0.0, progress=False, model=TINY_SCORER)
+                 batch_size=4, num_candidates=K, stride=4, val_fraction=0.0, progress=False, model=TINY_SCORER,
+                 label_temperature=0.1, mirror=True, choose_free=True, freeze_encoder=True)
     assert set(result["scenes"]) == {"eth", "zara"} and result["settings"]["scorer"] == "leave-one-out"
     for scene, other in (("eth", "zara"), ("zara", "eth")):
         meta = load_scorer_meta(out / "loo" / scene)
         assert meta["held_out"] == scene and meta["scenes"] == [other]
+        keys = ("steps", "label_temperature", "mirror", "choose_free", "freeze_encoder")
+        assert {k: meta["training"][k] for k in keys} == dict(zip(keys, (2, 0.1, True, True, True)))
     assert len(list((out / "cache").iterdir())) == 2  # one candidate cache per file, shared by the folds
     with pytest.raises(ConfigError, match="at least two scenes"):
         hlp(human=(str(files[0]),), out=str(out), flow=str(flow_dir), leave_one_out=True, num_candidates=K,

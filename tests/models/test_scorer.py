@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from crowdfm.errors import ConfigError, CrowdFMError
 from crowdfm.models.encoders import EncoderConfig
-from crowdfm.models.scorer import Scorer, ScorerConfig, closest_candidate, scorer_loss
+from crowdfm.models.scorer import Scorer, ScorerConfig, closest_candidate, constant_velocity_xi, scorer_loss
 from crowdfm.trajectory import DEFAULT_BASIS
 
 SMALL = EncoderConfig(d_model=32, point_hidden=16, fusion_layers=1)
@@ -65,15 +65,41 @@ def test_shapes_and_context_token_count(velocity_token):
         scorer.score(cand[..., :10], tokens)
 
 
-def test_permutation_equivariance():
+@pytest.mark.parametrize("relative", [False, True])
+def test_permutation_equivariance(relative):
     g = torch.Generator().manual_seed(2)
-    scorer = small_scorer()
+    scorer = small_scorer(relative_to_velocity=relative)
     inputs, cand = random_inputs(4, g), random_candidates(4, 9, g)
     with torch.no_grad():
         logits = scorer(inputs, cand)
         for _ in range(3):
             perm = torch.randperm(9, generator=g)
             torch.testing.assert_close(scorer(inputs, cand[:, perm]), logits[:, perm], atol=1e-5, rtol=1e-5)
+
+
+def test_constant_velocity_coefficients_are_the_line_v_t():
+    v = torch.tensor([[1.3, -0.4], [0.0, 0.7]])
+    xi = constant_velocity_xi(v, 11, DEFAULT_BASIS.horizon)  # (2, 2, 11)
+    paths = DEFAULT_BASIS.positions_torch(xi)  # (2, N, 2)
+    t = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
+    torch.testing.assert_close(paths, v[:, None, :] * t[:, None], atol=1e-5, rtol=1e-5)
+
+
+def test_relative_to_velocity_sees_the_ego_velocity():
+    """With `relative_to_velocity` the candidates' tokens depend on the ego velocity (it enters twice: the
+    context's velocity token and the candidates' departure from v t); a missing velocity is an error."""
+    g = torch.Generator().manual_seed(4)
+    scorer = small_scorer(relative_to_velocity=True)
+    assert scorer.trajectory.convs[0].in_channels == 4
+    inputs, cand = random_inputs(2, g), random_candidates(2, 5, g)
+    with torch.no_grad():
+        tokens = scorer.encode(inputs)
+        a = scorer.score(cand, tokens, None, inputs["velocity"])
+        b = scorer.score(cand, tokens, None, inputs["velocity"] + 0.5)  # same context tokens, other velocity
+        torch.testing.assert_close(scorer(inputs, cand), a)
+    assert not torch.allclose(a, b)
+    with pytest.raises(CrowdFMError, match="velocity must have shape"):
+        scorer.score(cand, tokens)
 
 
 def test_masked_candidates_have_no_influence():
@@ -171,6 +197,45 @@ def test_loss_with_masked_candidates():
     torch.testing.assert_close(padded, plain)
     with pytest.raises(CrowdFMError, match="must agree on"):
         scorer_loss(logits, paths, expert, cost[:, :3], 0.5)
+
+
+def test_soft_loss_closed_form():
+    """temperature > 0: cross-entropy to q = softmax(-d / temperature) (d: mean path distance), by hand."""
+    logits = torch.tensor([[1.0, 0.5, -1.0]], requires_grad=True)
+    paths = torch.tensor([[[[0.0, 0.0], [1.0, 0.0]], [[0.0, 0.0], [0.0, 1.0]], [[0.0, 0.0], [3.0, 0.0]]]])  # (1,3,2,2)
+    expert = torch.tensor([[[0.0, 0.0], [0.0, 0.9]]])
+    cost = torch.tensor([[1.0, 4.0, 0.5]])
+    d = np.array([math.hypot(1.0, 0.9), 0.1, math.hypot(3.0, 0.9)]) / 2  # mean over the 2 times (the first is 0)
+    q = np.exp(-d / 0.2) / np.exp(-d / 0.2).sum()
+    p = np.exp([1.0, 0.5, -1.0]) / np.exp([1.0, 0.5, -1.0]).sum()
+    loss = scorer_loss(logits, paths, expert, cost, lam=0.3, temperature=0.2)
+    assert loss.item() == pytest.approx(-(q * np.log(p)).sum() + 0.3 * float(p @ [1.0, 4.0, 0.5]), rel=1e-6)
+    loss.backward()
+    grad = p - q + 0.3 * p * (np.array([1.0, 4.0, 0.5]) - p @ [1.0, 4.0, 0.5])
+    np.testing.assert_allclose(logits.grad[0].numpy(), grad, rtol=1e-5, atol=1e-7)
+    with pytest.raises(CrowdFMError, match="temperature"):
+        scorer_loss(logits, paths, expert, cost, lam=0.3, temperature=-1.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.05, 2.0))
+def test_soft_loss_limits_and_padding(seed, temperature):
+    """A vanishing temperature gives the hard label's loss; padded candidates (mask False, logit -inf) are
+    ignored; the gradient stays finite."""
+    g = torch.Generator().manual_seed(seed)
+    logits, paths = torch.randn(3, 5, generator=g), torch.randn(3, 5, 4, 2, generator=g)
+    expert, cost = torch.randn(3, 4, 2, generator=g), torch.rand(3, 5, generator=g)
+    hard = scorer_loss(logits, paths, expert, cost, 0.2)
+    torch.testing.assert_close(scorer_loss(logits, paths, expert, cost, 0.2, temperature=1e-6), hard)
+    mask = torch.tensor([True, True, True, True, False]).expand(3, 5)
+    padded_paths = paths.clone()
+    padded_paths[:, 4] = expert  # the padded slot would be the closest if it counted
+    leaf = logits.masked_fill(~mask, float("-inf")).requires_grad_(True)
+    padded = scorer_loss(leaf, padded_paths, expert, cost, 0.2, mask, temperature=temperature)
+    plain = scorer_loss(logits[:, :4], paths[:, :4], expert, cost[:, :4], 0.2, temperature=temperature)
+    torch.testing.assert_close(padded, plain)
+    padded.backward()
+    assert torch.isfinite(leaf.grad).all()
 
 
 def test_learns_to_pick_the_closest_candidate():

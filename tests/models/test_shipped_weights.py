@@ -38,7 +38,7 @@ def test_shipped_flow_samples_are_pinned(scale):
     np.testing.assert_allclose(golden_endpoints(scale), GOLDEN[scale], atol=2e-3)
 
 
-SCORER_GOLDEN = [-3.1493, -8.6938, -11.0857, -0.0035]  # logits of the shipped scorer for the 4 candidates of `golden_logits`
+SCORER_GOLDEN = [-9.7252, -9.0239, -11.0919, -3.8902]  # logits of the shipped scorer for the 4 candidates of `golden_logits`
 
 
 def golden_logits() -> np.ndarray:

@@ -2,6 +2,7 @@
 the loop (learns, checkpoints, resumes bit for bit) and the `train-scorer` entry point; tiny models only."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -131,6 +132,45 @@ def test_observation_scaling_is_a_similarity():
     np.testing.assert_allclose(big.heading, obs.heading)  # a direction
     with pytest.raises(CrowdFMError, match="scale factor"):
         obs.scaled(0.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-5, 5), min_size=10, max_size=10))
+def test_mirror_reflects_every_field_across_the_x_axis(v):
+    obs = Observation.empty(goal=(v[0], v[1]), velocity=(v[2], v[3]))
+    obs.points[0], obs.points_mask[0] = (v[4], v[5]), True
+    obs.peds[0], obs.peds_mask[0] = (v[6], v[7], v[8], v[9]), True
+    m = obs.mirrored()
+    np.testing.assert_array_equal(m.points[0], obs.points[0] * [1, -1])
+    np.testing.assert_array_equal(m.peds[0], obs.peds[0] * [1, -1, 1, -1])
+    assert m.peds[0, 1] == -np.float32(v[7]) and m.peds[0, 3] == -np.float32(v[9])
+    np.testing.assert_array_equal(m.goal * [1, -1], obs.goal)
+    np.testing.assert_array_equal(m.velocity * [1, -1], obs.velocity)
+    np.testing.assert_array_equal(m.heading * [1, -1], obs.heading)
+    np.testing.assert_array_equal(m.points_mask, obs.points_mask)
+    back = m.mirrored()
+    for name in OBS_KEYS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(obs, name))
+
+
+def test_mirrored_candidate_set(flow, tmp_path):
+    """A mirrored set is the mirror image sample by sample: its observations are `Observation.mirrored`, its
+    candidates' paths and its futures are reflected, so every path distance (and label) is unchanged."""
+    cands = generate_candidates(walkers(tmp_path / "w.txt"), *flow, FAST, tmp_path / "cache", progress=False)
+    m = cands.mirrored()
+    assert len(m) == len(cands)
+    for i in (0, len(cands) - 1):
+        want = cands.observation_at(i).mirrored()
+        for name in OBS_KEYS:
+            np.testing.assert_array_equal(m.observation_at(i).__dict__[name], want.__dict__[name])
+    paths, mpaths = DEFAULT_BASIS.positions(cands.candidates), DEFAULT_BASIS.positions(m.candidates)  # (S, K, N, 2)
+    np.testing.assert_allclose(mpaths, paths * [1, -1], atol=1e-6)
+    np.testing.assert_array_equal(m.future, cands.future * [1, -1])
+    d = path_distance(torch.as_tensor(paths), torch.as_tensor(cands.future))
+    dm = path_distance(torch.as_tensor(mpaths), torch.as_tensor(m.future))
+    torch.testing.assert_close(dm, d)
+    np.testing.assert_array_equal(m.scale, cands.scale)
+    np.testing.assert_array_equal(m.mirrored().candidates, cands.candidates)
 
 
 def test_candidates_are_the_planners(flow, flow_dir, tmp_path):
@@ -265,6 +305,20 @@ def test_init_from_flow_copies_the_encoder_and_checks_it_matches(flow):
                                                                                 d_model=32)), synthetic_set(4), model)
     with pytest.raises(ConfigError, match="lam"):
         TrainScorerConfig(lam=-1.0)
+
+
+def test_freeze_encoder_keeps_the_flows_encoder(flow, tmp_path):
+    """freeze_encoder: the context encoder stays the flow's, bit for bit; the scorer's own layers learn."""
+    config = TrainScorerConfig(steps=6, batch_size=8, warmup=1, val_every=3, ckpt_every=3, progress=False,
+                               freeze_encoder=True, model=replace(TINY_SCORER, encoder=flow[0].config.encoder))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)  # the weights fit_scorer starts from
+        start = train_module._init_scorer(config, synthetic_set(24), flow[0])
+    trained = fit_scorer(synthetic_set(24), synthetic_set(8, seed=1), tmp_path / "s", config, flow[0]).scorer
+    for name, value in flow[0].encoder.state_dict().items():
+        assert torch.equal(trained.encoder.state_dict()[name], value), name
+    assert not torch.equal(trained.modality, start.modality)  # the scorer's own layers moved
+    assert not torch.equal(trained.head[0].weight, start.head[0].weight)
 
 
 def test_train_scorer_entry_point_writes_outputs(flow_dir, tmp_path):

@@ -43,9 +43,9 @@ from crowdfm.models.scorer import Scorer, ScorerConfig
 from crowdfm.models.scorer_checkpoint import load_scorer
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
-from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.train.scorer import (
-    CandidateConfig, CandidateSet, TrainScorerConfig, fit_scorer, load_candidates, load_flow, split_by_person,
+    CandidateConfig, CandidateSet, TrainScorerConfig, choosable, cost_and_free, fit_scorer, load_candidates, load_flow,
+    split_by_person,
 )
 from crowdfm.trajectory import DEFAULT_BASIS
 
@@ -61,25 +61,7 @@ def hlp_distance(paths: np.ndarray, future: np.ndarray) -> np.ndarray:
 def choose(rank: np.ndarray, free: np.ndarray) -> np.ndarray:
     """The planners' rule: the lowest rank among the collision-free candidates, or among all when none is.
     rank (S, K) (lower is better), free (S, K) bool -> (S,) index; ties go to the first index."""
-    return np.where(free.any(axis=1), np.where(free, rank, np.inf).argmin(axis=1), rank.argmin(axis=1))
-
-
-def cost_and_free(cands: CandidateSet, cem: CEMPlanner) -> tuple[np.ndarray, np.ndarray]:
-    """The cost function J (S, K) of every candidate and whether it is collision-free (S, K), as in
-    `crowdfm.planning.crowdfm_planner`: every point and pedestrian of the observation, reference line to the
-    subgoal direction."""
-    pcfg = cem.config.projection
-    times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
-    J, free = np.zeros(cands.residual.shape), np.zeros(cands.residual.shape, bool)
-    for i in range(len(cands)):
-        obs = cands.observation_at(i).sanitized()
-        obstacles = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
-        cost_obstacles = (obstacles.predict(times)[None], obstacles.mask[None], obstacles.radii)
-        reference = torch.stack([torch.zeros(2), cem.reference_end(obs)])
-        xi = torch.as_tensor(cands.candidates[i])
-        J[i] = cem.score(xi, torch.as_tensor(cands.residual[i]), reference, cost_obstacles).numpy()
-        free[i] = cem.collision_free(xi, cost_obstacles)[0].numpy()
-    return J, free
+    return np.where(choosable(free), rank, np.inf).argmin(axis=1)
 
 
 @torch.no_grad()
@@ -93,13 +75,13 @@ def scorer_logits(scorer: Scorer, cands: CandidateSet, batch_size: int = 128) ->
     return np.concatenate(out)
 
 
-def scene_hlp(cands: CandidateSet, scorer: Scorer, cem: CEMPlanner) -> dict:
-    """One scene's row: samples and the mean HLP of each selector (see the module docstring)."""
+def scene_hlp(cands: CandidateSet, scorer: Scorer, J: np.ndarray) -> dict:
+    """One scene's row: samples and the mean HLP of each selector (see the module docstring); J (S, K) the cost
+    function and `cands.free` the collision-free candidates (`cost_and_free`)."""
     dist = np.concatenate([hlp_distance(DEFAULT_BASIS.positions(cands.candidates[i:i + 256]), cands.future[i:i + 256, None])
                            for i in range(0, len(cands), 256)])  # (S, K), in slices: paths are (S, K, N, 2)
     dist = dist / cands.scale[:, None]  # the cache holds scaled worlds: metres of the real one
-    J, free = cost_and_free(cands, cem)
-    picks = {"scorer": choose(-scorer_logits(scorer, cands), free), "cost": choose(J, free)}
+    picks = {"scorer": choose(-scorer_logits(scorer, cands), cands.free), "cost": choose(J, cands.free)}
     rows = np.arange(len(cands))
     constant = cands.observation["velocity"][:, None, :] * DEFAULT_BASIS.times[:, None]  # (S, N, 2)
     return {
@@ -122,6 +104,10 @@ def hlp(
     batch_size: int = 32,
     lr: float = 3e-4,
     lam: float = 0.1,
+    label_temperature: float = 0.1,
+    mirror: bool = False,
+    choose_free: bool = False,
+    freeze_encoder: bool = False,
     num_candidates: int = 64,
     stride: int = 5,
     min_speed: float = 0.2,
@@ -144,6 +130,10 @@ def hlp(
         batch_size: leave-one-out training batch size.
         lr: leave-one-out peak learning rate.
         lam: leave-one-out weight of the optimizer cost in the loss.
+        label_temperature: leave-one-out label temperature (0: hard labels; see `crowdfm train-scorer`).
+        mirror: leave-one-out: also train on every sample's mirror image.
+        choose_free: leave-one-out: learn the choice among the collision-free candidates (see train-scorer).
+        freeze_encoder: leave-one-out: keep the context encoder borrowed from the flow fixed.
         num_candidates: K, candidates per sample.
         stride: keep every stride-th frame step of each file.
         min_speed: leave out people slower than this over the horizon (m/s).
@@ -161,12 +151,14 @@ def hlp(
                                  speed_reference=speed_reference, seed=seed)
     cands = load_candidates(tuple(human), flow_model, fingerprint, candidates, cache or out_dir / "cache", progress)
     scenes = list(dict.fromkeys(cands.scene.tolist()))  # in file order
-    cem = CEMPlanner(CEMConfig())
+    J, cands.free = cost_and_free(cands, CEMPlanner(CEMConfig()))
     table = {}
     if leave_one_out:
         if len(scenes) < 2:
             raise ConfigError(f"leave-one-out needs files of at least two scenes, got only {scenes}")
-        config = TrainScorerConfig(steps=loo_steps, batch_size=batch_size, lr=lr, lam=lam, progress=progress, seed=seed,
+        config = TrainScorerConfig(steps=loo_steps, batch_size=batch_size, lr=lr, lam=lam, label_temperature=label_temperature,
+                                   mirror=mirror, choose_free=choose_free, freeze_encoder=freeze_encoder,
+                                   progress=progress, seed=seed,
                                    val_every=max(1, loo_steps // 4), ckpt_every=max(1, loo_steps // 2),
                                    model=copy.deepcopy(model))
         for scene in scenes:
@@ -174,7 +166,7 @@ def hlp(
             train, val = split_by_person(cands.subset(~held_out), val_fraction)
             meta = {"flow": fingerprint, "scenes": sorted(set(train.scene.tolist())), "held_out": scene}
             scorer = fit_scorer(train, val, out_dir / "loo" / scene, config, flow_model, meta=meta).scorer
-            table[scene] = scene_hlp(cands.subset(held_out), scorer, cem)
+            table[scene] = scene_hlp(cands.subset(held_out), scorer, J[held_out])
     else:
         directory = Path(checkpoint) if checkpoint else WEIGHTS_DIR / "scorer"
         if not (directory / WEIGHTS_FILE).exists():
@@ -183,7 +175,7 @@ def hlp(
                                   "; train one with `crowdfm train-scorer`, or use --leave-one-out")
         scorer = load_scorer(directory)
         for scene in scenes:
-            table[scene] = scene_hlp(cands.subset(cands.scene == scene), scorer, cem)
+            table[scene] = scene_hlp(cands.subset(cands.scene == scene), scorer, J[cands.scene == scene])
     result = {"scenes": table, "settings": {
         "flow": fingerprint, "scorer": "leave-one-out" if leave_one_out else str(checkpoint or WEIGHTS_DIR / "scorer"),
         "files": [Path(p).stem for p in human], "candidates": asdict(candidates),

@@ -3,12 +3,13 @@
     scorer = Scorer(ScorerConfig())
     logits = scorer(inputs, candidates, candidates_mask)      # inputs: crowdfm.models.inputs batch -> (B, K)
     tokens = scorer.encode(inputs)                             # or encode once ...
-    logits = scorer.score(candidates, tokens, candidates_mask)  # ... and score several candidate sets
+    logits = scorer.score(candidates, tokens, candidates_mask, inputs["velocity"])  # ... score several sets
     loss = scorer_loss(logits, paths, expert_path, optimizer_cost, lam=0.1, candidates_mask=mask)
 
 Architecture:
-    trajectory encoder : candidate (2, n+1) normalised -> 1D convs over the control points -> mean pool -> MLP
-                         -> one token per candidate (B, K, D)
+    trajectory encoder : candidate (2, n+1) normalised (with `relative_to_velocity`, also its difference from
+                         the ego's constant-velocity path: 4 channels) -> 1D convs over the control points
+                         -> mean pool -> MLP -> one token per candidate (B, K, D)
     context encoder    : `crowdfm.models.encoders.ContextEncoder`, the flow model's (static, dynamic, goal and,
                          if enabled, velocity tokens) -> (B, T, D_ctx), projected to D when the widths differ
     modality types     : a learned embedding added per token kind: traj, static, dynamic, goal (, velocity)
@@ -60,6 +61,11 @@ class ScorerConfig:
     """dropout inside the Transformer"""
     min_std: float = 1e-3
     """floor of the normaliser's standard deviations"""
+    relative_to_velocity: bool = False
+    """give the trajectory encoder, besides each normalised candidate, its difference from the constant-velocity
+    path of the ego (4 input channels instead of 2): how far each candidate departs from keeping one's pace"""
+    horizon: float = 5.0
+    """the candidates' horizon T, s (for the constant-velocity path's coefficients)"""
 
     def __post_init__(self):
         if isinstance(self.encoder, dict):
@@ -76,15 +82,18 @@ class ScorerConfig:
             raise ConfigError(f"ScorerConfig.dropout must be in [0, 1), got {self.dropout!r}")
         if not self.min_std > 0:
             raise ConfigError(f"ScorerConfig.min_std must be positive, got {self.min_std!r}")
+        if not self.horizon > 0:
+            raise ConfigError(f"ScorerConfig.horizon must be positive, got {self.horizon!r}")
 
 
 class TrajectoryEncoder(nn.Module):
-    """Normalised candidates (B, K, 2, n+1) -> tokens (B, K, D): 1D convs over the control points, mean pool, MLP."""
+    """Normalised candidates (B, K, C, n+1), C = 2 or 4 channels -> tokens (B, K, D): 1D convs over the control
+    points, mean pool, MLP."""
 
     def __init__(self, config: ScorerConfig):
         super().__init__()
         layers: list[nn.Module] = []
-        width = 2
+        width = 4 if config.relative_to_velocity else 2
         for _ in range(config.traj_layers):
             layers += [nn.Conv1d(width, config.traj_channels, kernel_size=3, padding=1), nn.ReLU()]
             width = config.traj_channels
@@ -117,9 +126,11 @@ class Scorer(nn.Module):
         tokens, _ = self.encoder(self.normalizer.normalize_inputs(inputs))
         return tokens
 
-    def score(self, candidates: torch.Tensor, context: torch.Tensor, candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def score(self, candidates: torch.Tensor, context: torch.Tensor, candidates_mask: torch.Tensor | None = None,
+              velocity: torch.Tensor | None = None) -> torch.Tensor:
         """candidates (B, K, 2, n+1) metres, ego frame; context tokens (B, T, D_ctx); candidates_mask (B, K) bool
-        (True = real) -> logits (B, K), -inf where masked."""
+        (True = real); velocity (B, 2) the ego's, m/s (needed when `relative_to_velocity`) -> logits (B, K),
+        -inf where masked."""
         b, k = candidates.shape[:2]
         if candidates.shape[2:] != (2, self.config.num_coeffs):
             raise CrowdFMError(f"candidates must have shape (B, K, 2, {self.config.num_coeffs}), got {tuple(candidates.shape)}")
@@ -134,7 +145,14 @@ class Scorer(nn.Module):
             raise CrowdFMError(f"candidates_mask rows {empty.nonzero().flatten().tolist()[:5]} have no real candidate")
         # zero the padded candidates, so that a NaN there cannot leak through 0-weight attention
         xi = torch.where(candidates_mask[..., None, None], candidates, 0.0)
-        traj = self.trajectory(self.normalizer.normalize_xi(xi)) + self.modality[0]  # (B, K, D)
+        z = self.normalizer.normalize_xi(xi)  # (B, K, 2, n+1)
+        if self.config.relative_to_velocity:
+            if velocity is None or velocity.shape != (b, 2):
+                raise CrowdFMError(f"relative_to_velocity: velocity must have shape ({b}, 2), got "
+                                   f"{None if velocity is None else tuple(velocity.shape)}")
+            cv = constant_velocity_xi(velocity.to(xi.dtype), self.config.num_coeffs, self.config.horizon)  # (B, 2, n+1)
+            z = torch.cat([z, z - self.normalizer.normalize_xi(cv[:, None])], dim=2)  # (B, K, 4, n+1): (xi - cv) / std
+        traj = self.trajectory(z) + self.modality[0]  # (B, K, D)
         ctx = self.context_proj(context) + self.modality[1:]  # (B, T, D)
         ignore = torch.cat([~candidates_mask, torch.zeros(b, ctx.shape[1], dtype=torch.bool, device=ctx.device)], 1)
         ignore = None if bool(candidates_mask.all()) else ignore  # no padding: let torch take its fused path
@@ -145,7 +163,14 @@ class Scorer(nn.Module):
     def forward(self, inputs: dict[str, torch.Tensor], candidates: torch.Tensor,
                 candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
         """Raw input batch, candidates (B, K, 2, n+1), mask (B, K) -> logits (B, K)."""
-        return self.score(candidates, self.encode(inputs), candidates_mask)
+        return self.score(candidates, self.encode(inputs), candidates_mask, inputs["velocity"])
+
+
+def constant_velocity_xi(velocity: torch.Tensor, num_coeffs: int, horizon: float) -> torch.Tensor:
+    """Bernstein coefficients (B, 2, n+1) of the constant-velocity path p(t) = v t over [0, horizon], velocity
+    (B, 2): p is linear in tau = t / T, and a line's Bernstein coefficients are equally spaced, c_i = v T i / n."""
+    ramp = torch.linspace(0.0, horizon, num_coeffs, dtype=velocity.dtype, device=velocity.device)  # (n+1,)
+    return velocity[:, :, None] * ramp
 
 
 def closest_candidate(candidate_paths: torch.Tensor, expert_path: torch.Tensor,
@@ -164,11 +189,17 @@ def closest_candidate(candidate_paths: torch.Tensor, expert_path: torch.Tensor,
 
 
 def scorer_loss(logits: torch.Tensor, candidate_paths: torch.Tensor, expert_path: torch.Tensor,
-                optimizer_cost: torch.Tensor, lam: float, candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+                optimizer_cost: torch.Tensor, lam: float, candidates_mask: torch.Tensor | None = None,
+                temperature: float = 0.0) -> torch.Tensor:
     """Cross-entropy to the candidate closest to the expert + lam * mean expected optimizer cost.
 
     logits (B, K), candidate_paths (B, K, N, 2), expert_path (B, N, 2), optimizer_cost (B, K) (the projection
     residuals), candidates_mask (B, K) -> scalar.
+
+    temperature = 0 (the paper): the target is the one closest candidate j (`closest_candidate`). temperature
+    > 0 (in the paths' length unit): a soft target q_k = softmax_k(-d_k / temperature) over the real candidates,
+    d_k their path distance to the expert; its argmax is still j. Many of K candidates are almost as close as j,
+    and a hard label calls them all equally wrong; the soft one ranks them by how close they are.
 
     The paper writes "+ lambda * mean(cost_optimizer)". Taken literally that term is a constant of the
     candidates and has no gradient with respect to the scorer. We use its expectation under the scorer's
@@ -178,7 +209,17 @@ def scorer_loss(logits: torch.Tensor, candidate_paths: torch.Tensor, expert_path
     if logits.shape != candidate_paths.shape[:2] or optimizer_cost.shape != logits.shape:
         raise CrowdFMError(f"logits {tuple(logits.shape)}, candidate_paths {tuple(candidate_paths.shape)} and "
                            f"optimizer_cost {tuple(optimizer_cost.shape)} must agree on (B, K)")
-    labels = closest_candidate(candidate_paths, expert_path, candidates_mask)  # (B,)
+    if not temperature >= 0:
+        raise CrowdFMError(f"temperature must be >= 0, got {temperature!r}")
     cost = optimizer_cost if candidates_mask is None else torch.where(candidates_mask, optimizer_cost, 0.0)
     expected_cost = (logits.softmax(dim=1) * cost).sum(dim=1)  # (B,)
-    return F.cross_entropy(logits, labels) + lam * expected_cost.mean()
+    if temperature == 0:
+        labels = closest_candidate(candidate_paths, expert_path, candidates_mask)  # (B,)
+        return F.cross_entropy(logits, labels) + lam * expected_cost.mean()
+    dist = (candidate_paths - expert_path[:, None]).norm(dim=-1).mean(dim=-1)  # (B, K)
+    if candidates_mask is not None:
+        dist = dist.masked_fill(~candidates_mask, float("inf"))
+    target = (-dist / temperature).softmax(dim=1)  # (B, K), 0 on padding
+    log_p = logits.log_softmax(dim=1)
+    cross = -torch.where(target > 0, target * log_p, 0.0).sum(dim=1)  # padding: 0 * -inf left out
+    return cross.mean() + lam * expected_cost.mean()

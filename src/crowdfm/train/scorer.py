@@ -26,7 +26,11 @@ the real world (scaled distance / s). Every selector (scorer, cost function, the
 very same cached candidate sets, so the comparison between them is fair.
 
 Training. Label = the candidate closest to the human future (mean distance over the N sample times);
-loss = cross-entropy + lam * softmax-weighted residual (`crowdfm.models.scorer.scorer_loss`). Validation
+loss = cross-entropy + lam * softmax-weighted residual (`crowdfm.models.scorer.scorer_loss`). Options:
+`label_temperature` > 0 replaces the one-hot label by soft targets softmax(-distance / temperature) (their
+argmax is still the label); `choose_free` learns the choice the planners make, among the collision-free
+candidates (`choosable`; the label is the closest of those, the scorer still sees all K); `mirror` adds every
+sample's mirror image (`CandidateSet.mirrored`). Validation
 holds out whole people (a hash of file and pedestrian id), so the overlapping windows of one walk never sit on
 both sides. The scorer's context encoder and normaliser start from the flow model's (the paper borrows them)
 and are fine-tuned. AdamW, warm-up then cosine decay. Every `ckpt_every` steps `out` receives the scorer
@@ -57,10 +61,11 @@ from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, c
 from crowdfm.models.checkpoint import load_training_state, save_training_state
 from crowdfm.models.flow import CollisionGuidance, FlowModel, GuidanceConfig, sample
 from crowdfm.models.inputs import inputs_from_dict, observation_batch
-from crowdfm.models.scorer import Scorer, ScorerConfig, closest_candidate, scorer_loss
+from crowdfm.models.scorer import Scorer, ScorerConfig, scorer_loss
 from crowdfm.models.scorer_checkpoint import save_scorer
-from crowdfm.observation import Observation
+from crowdfm.observation import MIRROR_SIGNS, Observation
 from crowdfm.paths import WEIGHTS_DIR
+from crowdfm.planning.cem import CEMConfig, CEMPlanner
 from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.planning.projection import Projection, ProjectionConfig
 from crowdfm.trajectory import DEFAULT_BASIS
@@ -146,20 +151,33 @@ class CandidateSet:
     """(S,) str file stem"""
     scene: np.ndarray
     """(S,) str recording location (`crowdfm.data.human.scene_name`)"""
+    free: np.ndarray | None = None
+    """(S, K) bool the collision-free candidates (`cost_and_free`; `choosable` applies the planners' rule to
+    them); not cached: None until set"""
 
     def __len__(self) -> int:
         return len(self.future)
 
     def subset(self, idx: np.ndarray) -> "CandidateSet":
         """The samples `idx` (indices or a boolean mask)."""
-        return CandidateSet({k: v[idx] for k, v in self.observation.items()}, **{k: getattr(self, k)[idx] for k in _ROW_KEYS})
+        return CandidateSet({k: v[idx] for k, v in self.observation.items()}, **{k: getattr(self, k)[idx] for k in _ROW_KEYS},
+                            free=None if self.free is None else self.free[idx])
 
     @classmethod
     def concat(cls, sets: list["CandidateSet"]) -> "CandidateSet":
         if not sets:
             raise DataError("no human samples to concatenate")
         obs = {k: np.concatenate([s.observation[k] for s in sets]) for k in OBS_KEYS}
-        return cls(obs, **{k: np.concatenate([getattr(s, k) for s in sets]) for k in _ROW_KEYS})
+        free = None if any(s.free is None for s in sets) else np.concatenate([s.free for s in sets])
+        return cls(obs, **{k: np.concatenate([getattr(s, k) for s in sets]) for k in _ROW_KEYS}, free=free)
+
+    def mirrored(self) -> "CandidateSet":
+        """The same samples reflected across each ego x axis (y -> -y): observation, future and candidates."""
+        obs = {k: v * MIRROR_SIGNS[k] if k in MIRROR_SIGNS else v for k, v in self.observation.items()}
+        rows = {k: getattr(self, k) for k in _ROW_KEYS}
+        rows["future"] = self.future * np.array([1, -1], np.float32)  # (S, N, 2)
+        rows["candidates"] = self.candidates * np.array([1, -1], np.float32)[:, None]  # (S, K, 2, n+1)
+        return CandidateSet(obs, **rows, free=self.free)  # a reflection keeps every clearance
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Flat dict for npz storage (observation fields prefixed `obs_`)."""
@@ -297,6 +315,30 @@ def load_candidates(human: tuple[str, ...], flow: FlowModel, fingerprint: str, c
     return CandidateSet.concat(sets)
 
 
+def cost_and_free(cands: CandidateSet, cem: CEMPlanner) -> tuple[np.ndarray, np.ndarray]:
+    """The cost function J (S, K) of every candidate and whether it is collision-free (S, K), as in
+    `crowdfm.planning.crowdfm_planner`: every point and pedestrian of the observation, reference line to the
+    subgoal direction."""
+    pcfg = cem.config.projection
+    times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
+    J, free = np.zeros(cands.residual.shape), np.zeros(cands.residual.shape, bool)
+    for i in range(len(cands)):
+        obs = cands.observation_at(i).sanitized()
+        obstacles = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
+        cost_obstacles = (obstacles.predict(times)[None], obstacles.mask[None], obstacles.radii)
+        reference = torch.stack([torch.zeros(2), cem.reference_end(obs)])
+        xi = torch.as_tensor(cands.candidates[i])
+        J[i] = cem.score(xi, torch.as_tensor(cands.residual[i]), reference, cost_obstacles).numpy()
+        free[i] = cem.collision_free(xi, cost_obstacles)[0].numpy()
+    return J, free
+
+
+def choosable(free: np.ndarray) -> np.ndarray:
+    """What the planners' rule chooses among: the collision-free candidates, or all of them when none is.
+    free (S, K) bool -> (S, K) bool."""
+    return free | ~free.any(axis=1, keepdims=True)
+
+
 def split_by_person(cands: CandidateSet, val_fraction: float) -> tuple[CandidateSet, CandidateSet | None]:
     """(train, val): a person (file, pedestrian id) is in val when a hash of them falls below val_fraction."""
     bucket = np.array([zlib.crc32(f"{s}:{p}".encode()) % 10000 for s, p in zip(cands.source, cands.ped_id)])
@@ -323,6 +365,15 @@ class TrainScorerConfig:
     """clip the gradient norm to this value"""
     lam: float = 0.1
     """weight of the softmax-weighted optimizer cost in the loss"""
+    label_temperature: float = 0.1
+    """0: the hard label (the closest candidate, the paper); > 0: soft targets softmax(-distance / this), in
+    metres of the speed-scaled world (`crowdfm.models.scorer.scorer_loss`); 0.1 lowered the leave-one-scene-out
+    HLP by 0.015-0.03 m in every scene but eth, where it was equal"""
+    mirror: bool = False
+    """train on every sample and its mirror image (y -> -y): twice the scenes, no left/right preference"""
+    choose_free: bool = False
+    """learn the choice the planners make: among the `choosable` candidates (collision-free first), with the
+    label the closest of those; the scorer still sees all K (needs `CandidateSet.free`)"""
     val_every: int = 250
     """steps between validations"""
     ckpt_every: int = 500
@@ -331,6 +382,9 @@ class TrainScorerConfig:
     """samples per forward pass in validation"""
     init_from_flow: bool = True
     """start the context encoder and normaliser from the flow model's (else: fresh, normaliser fitted)"""
+    freeze_encoder: bool = False
+    """keep the context encoder as it starts (the flow's, learnt on the expert data): only the trajectory
+    encoder, the modality embeddings, the fusion Transformer and the head are trained"""
     seed: int = 0
     """seed of the initial weights and the data order"""
     progress: bool = True
@@ -348,7 +402,7 @@ class TrainScorerConfig:
         for name in ("lr", "grad_clip"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("weight_decay", "lam"):
+        for name in ("weight_decay", "lam", "label_temperature"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
 
@@ -363,10 +417,21 @@ class TrainScorerResult:
     """the output folder"""
 
 
-def _batch(cands: CandidateSet, idx) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """inputs, candidates (B, K, 2, n+1), residual (B, K), future (B, N, 2) of the samples idx."""
+def _batch(cands: CandidateSet, idx, choose_free: bool = False) -> tuple[dict, torch.Tensor, torch.Tensor,
+                                                                         torch.Tensor, torch.Tensor | None]:
+    """inputs, candidates (B, K, 2, n+1), residual (B, K), future (B, N, 2) of the samples idx, and the mask
+    (B, K) of the candidates the loss chooses among (None: all)."""
+    mask = torch.as_tensor(choosable(cands.free[idx])) if choose_free else None
     return (cands.inputs(idx), torch.as_tensor(cands.candidates[idx]), torch.as_tensor(cands.residual[idx]),
-            torch.as_tensor(cands.future[idx]))
+            torch.as_tensor(cands.future[idx]), mask)
+
+
+def _loss(logits: torch.Tensor, xi: torch.Tensor, residual: torch.Tensor, future: torch.Tensor,
+          mask: torch.Tensor | None, lam: float, temperature: float) -> torch.Tensor:
+    """`scorer_loss` of logits (B, K) computed over all K candidates, restricted to those of `mask` (B, K)."""
+    if mask is not None:
+        logits = logits.masked_fill(~mask, float("-inf"))
+    return scorer_loss(logits, DEFAULT_BASIS.positions_torch(xi), future, residual, lam, mask, temperature)
 
 
 def path_distance(paths: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
@@ -376,20 +441,24 @@ def path_distance(paths: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 128) -> dict:
-    """Mean loss, accuracy (the top logit is the label), HLP of the top logit and the best-of-K HLP (metres)."""
+def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 128, temperature: float = 0.0,
+             choose_free: bool = False) -> dict:
+    """Mean loss (`scorer_loss` with lam and temperature), accuracy (the top logit is the label), HLP of the top
+    logit and the best-of-K HLP (metres); with choose_free all four among the `choosable` candidates."""
     was_training = scorer.training
     scorer.eval()
     sums = {"loss": 0.0, "accuracy": 0.0, "hlp": 0.0, "best_of_k": 0.0}
     for start in range(0, len(cands), batch_size):
         idx = np.arange(start, min(len(cands), start + batch_size))
-        inputs, xi, residual, future = _batch(cands, idx)
+        inputs, xi, residual, future, mask = _batch(cands, idx, choose_free)
         logits = scorer(inputs, xi)  # (B, K)
         paths = DEFAULT_BASIS.positions_torch(xi)  # (B, K, N, 2)
         dist = path_distance(paths, future) / torch.as_tensor(cands.scale[idx])[:, None]  # (B, K) metres
+        sums["loss"] += float(_loss(logits, xi, residual, future, mask, lam, temperature)) * len(idx)
+        if mask is not None:
+            logits, dist = logits.masked_fill(~mask, float("-inf")), dist.masked_fill(~mask, float("inf"))
         top = logits.argmax(dim=1)
-        sums["loss"] += float(scorer_loss(logits, paths, future, residual, lam)) * len(idx)
-        sums["accuracy"] += float((top == closest_candidate(paths, future)).sum())
+        sums["accuracy"] += float((top == dist.argmin(dim=1)).sum())
         sums["hlp"] += float(dist.gather(1, top[:, None]).sum())
         sums["best_of_k"] += float(dist.min(dim=1).values.sum())
     scorer.train(was_training)
@@ -419,11 +488,19 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
     out = Path(out)
     if len(train) == 0:
         raise DataError("the scorer's training split is empty")
+    training = {k: v for k, v in asdict(config).items() if k not in ("model", "progress")}
+    meta = {**(meta or {}), "training": training}  # the settings that made it, beside the architecture
+    if config.choose_free and (train.free is None or (val is not None and val.free is None)):
+        raise ConfigError("choose_free needs the candidate sets' `free` masks (set them from `cost_and_free`)")
+    if config.mirror:
+        train = CandidateSet.concat([train, train.mirrored()])
     with torch.random.fork_rng(devices=[]):  # seeded weights and dropout; the global RNG state is left alone
         torch.manual_seed(config.seed)
         scorer = _init_scorer(config, train, flow)
+        scorer.encoder.requires_grad_(not config.freeze_encoder)
         rng = np.random.default_rng(config.seed)
-        optimizer = torch.optim.AdamW(scorer.parameters(), lr=config.lr, weight_decay=config.weight_decay, foreach=True)
+        trained = [p for p in scorer.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(trained, lr=config.lr, weight_decay=config.weight_decay, foreach=True)
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, config))
         history: dict = {"train": [], "val": []}
         step = 0
@@ -450,18 +527,19 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
         bar = tqdm(total=config.steps, initial=step, disable=not config.progress, desc="train-scorer", dynamic_ncols=True)
         while step < config.steps:
             scorer.train()
-            inputs, xi, residual, future = _batch(train, rng.integers(0, len(train), config.batch_size))
-            logits = scorer(inputs, xi)
-            loss = scorer_loss(logits, DEFAULT_BASIS.positions_torch(xi), future, residual, config.lam)
+            inputs, xi, residual, future, mask = _batch(train, rng.integers(0, len(train), config.batch_size),
+                                                        config.choose_free)
+            loss = _loss(scorer(inputs, xi), xi, residual, future, mask, config.lam, config.label_temperature)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(scorer.parameters(), config.grad_clip)
+            nn.utils.clip_grad_norm_(trained, config.grad_clip)
             optimizer.step()
             schedule.step()
             step += 1
             history["train"].append(loss.item())
             if val is not None and (step % config.val_every == 0 or step == config.steps):
-                history["val"].append({"step": step, **evaluate(scorer, val, config.lam, config.eval_batch)})
+                history["val"].append({"step": step, **evaluate(scorer, val, config.lam, config.eval_batch,
+                                                                     config.label_temperature, config.choose_free)})
             if step % config.ckpt_every == 0 or step == config.steps:
                 checkpoint()
             bar.update(1)
@@ -523,6 +601,9 @@ def train_scorer(
     weight_decay: float = 1e-4,
     warmup: int = 100,
     lam: float = 0.1,
+    label_temperature: float = 0.1,
+    mirror: bool = False,
+    choose_free: bool = False,
     num_candidates: int = 64,
     stride: int = 5,
     min_speed: float = 0.2,
@@ -532,6 +613,7 @@ def train_scorer(
     val_every: int = 250,
     ckpt_every: int = 500,
     init_from_flow: bool = True,
+    freeze_encoder: bool = False,
     seed: int = 0,
     resume: bool = True,
     progress: bool = True,
@@ -550,6 +632,9 @@ def train_scorer(
         weight_decay: AdamW weight decay.
         warmup: linear learning-rate warm-up steps.
         lam: weight of the softmax-weighted optimizer cost in the loss.
+        label_temperature: 0: hard labels (the closest candidate); > 0: soft targets softmax(-distance / this).
+        mirror: also train on every sample's mirror image (y -> -y).
+        choose_free: learn the planners' choice: among the collision-free candidates, label the closest of those.
         num_candidates: K, candidates per sample.
         stride: keep every stride-th frame step of each file.
         min_speed: leave out people slower than this over the horizon (m/s).
@@ -559,6 +644,7 @@ def train_scorer(
         val_every: steps between validations.
         ckpt_every: steps between checkpoints.
         init_from_flow: start the context encoder and normaliser from the flow model's.
+        freeze_encoder: keep that context encoder fixed; train only the scorer's own layers.
         seed: seed of the candidates' noise, the initial weights and the data order.
         resume: continue from OUT/training_state.pt when it exists.
         progress: show progress bars.
@@ -570,12 +656,16 @@ def train_scorer(
     if not files:
         raise ConfigError(f"exclude_scene={exclude_scene!r} leaves none of the human files {list(human)}")
     config = TrainScorerConfig(steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup=warmup,
-                               lam=lam, val_every=val_every, ckpt_every=ckpt_every, init_from_flow=init_from_flow,
+                               lam=lam, label_temperature=label_temperature, mirror=mirror, choose_free=choose_free,
+                               freeze_encoder=freeze_encoder, val_every=val_every, ckpt_every=ckpt_every,
+                               init_from_flow=init_from_flow,
                                seed=seed, progress=progress, model=copy.deepcopy(model))
     candidates = CandidateConfig(num_candidates=num_candidates, stride=stride, min_speed=min_speed,
                                  speed_reference=speed_reference, seed=seed)
     flow_model, fingerprint = load_flow(flow)
     cands = load_candidates(files, flow_model, fingerprint, candidates, cache or Path(out) / "cache", progress)
+    if choose_free:
+        cands.free = cost_and_free(cands, CEMPlanner(CEMConfig()))[1]
     train, val = split_by_person(cands, val_fraction)
     meta = {"flow": fingerprint, "flow_dir": str(flow or WEIGHTS_DIR / "flow"), "files": [Path(p).stem for p in files],
             "scenes": sorted(set(cands.scene.tolist())), "samples": len(cands), "candidates": asdict(candidates)}
