@@ -175,7 +175,8 @@ def hlp(
                                   "; train one with `crowdfm train-scorer`, or use --leave-one-out")
         scorer = load_scorer(directory)
         for scene in scenes:
-            table[scene] = scene_hlp(cands.subset(cands.scene == scene), scorer, J[cands.scene == scene])
+            rows = cands.scene == scene
+            table[scene] = scene_hlp(cands.subset(rows), scorer, J[rows])
     result = {"scenes": table, "settings": {
         "flow": fingerprint, "scorer": "leave-one-out" if leave_one_out else str(checkpoint or WEIGHTS_DIR / "scorer"),
         "files": [Path(p).stem for p in human], "candidates": asdict(candidates),

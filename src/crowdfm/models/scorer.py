@@ -173,19 +173,25 @@ def constant_velocity_xi(velocity: torch.Tensor, num_coeffs: int, horizon: float
     return velocity[:, :, None] * ramp
 
 
+def path_distance(paths: torch.Tensor, expert_path: torch.Tensor,
+                  candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Each candidate's distance to the expert, mean_t ||P_k(t) - P_expert(t)||_2 (the HLP of choosing it):
+    paths (B, K, N, 2), expert_path (B, N, 2), candidates_mask (B, K) -> (B, K) in the inputs' length unit
+    (a `CandidateSet`'s are scaled: divide by its `scale` for metres), +inf on padded candidates."""
+    if paths.ndim != 4 or expert_path.shape != (paths.shape[0], *paths.shape[2:]):
+        raise CrowdFMError(f"candidate_paths (B, K, N, 2) and expert_path (B, N, 2) disagree: "
+                           f"{tuple(paths.shape)} vs {tuple(expert_path.shape)}")
+    dist = (paths - expert_path[:, None]).norm(dim=-1).mean(dim=-1)  # (B, K)
+    return dist if candidates_mask is None else dist.masked_fill(~candidates_mask, float("inf"))
+
+
 def closest_candidate(candidate_paths: torch.Tensor, expert_path: torch.Tensor,
                       candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
-    """The label j = argmin_k mean_t ||P_k(t) - P_expert(t)||_2 among the real candidates.
+    """The label j = argmin_k `path_distance` among the real candidates.
 
     candidate_paths (B, K, N, 2), expert_path (B, N, 2), candidates_mask (B, K) -> (B,) long.
     """
-    if candidate_paths.ndim != 4 or expert_path.shape != (candidate_paths.shape[0], *candidate_paths.shape[2:]):
-        raise CrowdFMError(f"candidate_paths (B, K, N, 2) and expert_path (B, N, 2) disagree: "
-                           f"{tuple(candidate_paths.shape)} vs {tuple(expert_path.shape)}")
-    dist = (candidate_paths - expert_path[:, None]).norm(dim=-1).mean(dim=-1)  # (B, K)
-    if candidates_mask is not None:
-        dist = dist.masked_fill(~candidates_mask, float("inf"))
-    return dist.argmin(dim=1)
+    return path_distance(candidate_paths, expert_path, candidates_mask).argmin(dim=1)
 
 
 def scorer_loss(logits: torch.Tensor, candidate_paths: torch.Tensor, expert_path: torch.Tensor,
@@ -213,12 +219,9 @@ def scorer_loss(logits: torch.Tensor, candidate_paths: torch.Tensor, expert_path
         raise CrowdFMError(f"temperature must be >= 0, got {temperature!r}")
     cost = optimizer_cost if candidates_mask is None else torch.where(candidates_mask, optimizer_cost, 0.0)
     expected_cost = (logits.softmax(dim=1) * cost).sum(dim=1)  # (B,)
+    dist = path_distance(candidate_paths, expert_path, candidates_mask)  # (B, K), inf on padding
     if temperature == 0:
-        labels = closest_candidate(candidate_paths, expert_path, candidates_mask)  # (B,)
-        return F.cross_entropy(logits, labels) + lam * expected_cost.mean()
-    dist = (candidate_paths - expert_path[:, None]).norm(dim=-1).mean(dim=-1)  # (B, K)
-    if candidates_mask is not None:
-        dist = dist.masked_fill(~candidates_mask, float("inf"))
+        return F.cross_entropy(logits, dist.argmin(dim=1)) + lam * expected_cost.mean()  # the closest candidate
     target = (-dist / temperature).softmax(dim=1)  # (B, K), 0 on padding
     log_p = logits.log_softmax(dim=1)
     cross = -torch.where(target > 0, target * log_p, 0.0).sum(dim=1)  # padding: 0 * -inf left out

@@ -61,7 +61,7 @@ from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, c
 from crowdfm.models.checkpoint import load_training_state, save_training_state
 from crowdfm.models.flow import CollisionGuidance, FlowModel, GuidanceConfig, sample
 from crowdfm.models.inputs import inputs_from_dict, observation_batch
-from crowdfm.models.scorer import Scorer, ScorerConfig, scorer_loss
+from crowdfm.models.scorer import Scorer, ScorerConfig, path_distance, scorer_loss
 from crowdfm.models.scorer_checkpoint import save_scorer
 from crowdfm.observation import MIRROR_SIGNS, Observation
 from crowdfm.paths import WEIGHTS_DIR
@@ -426,18 +426,13 @@ def _batch(cands: CandidateSet, idx, choose_free: bool = False) -> tuple[dict, t
             torch.as_tensor(cands.future[idx]), mask)
 
 
-def _loss(logits: torch.Tensor, xi: torch.Tensor, residual: torch.Tensor, future: torch.Tensor,
+def _loss(logits: torch.Tensor, paths: torch.Tensor, residual: torch.Tensor, future: torch.Tensor,
           mask: torch.Tensor | None, lam: float, temperature: float) -> torch.Tensor:
-    """`scorer_loss` of logits (B, K) computed over all K candidates, restricted to those of `mask` (B, K)."""
+    """`scorer_loss` of logits (B, K) computed over all K candidates (paths (B, K, N, 2)), restricted to those
+    of `mask` (B, K)."""
     if mask is not None:
         logits = logits.masked_fill(~mask, float("-inf"))
-    return scorer_loss(logits, DEFAULT_BASIS.positions_torch(xi), future, residual, lam, mask, temperature)
-
-
-def path_distance(paths: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-    """HLP of each candidate: mean over the N times of ||P_k(t) - P_h(t)||; paths (B, K, N, 2), future (B, N, 2)
-    -> (B, K) in the inputs' units (a CandidateSet's are scaled: divide by its `scale` for metres)."""
-    return (paths - future[:, None]).norm(dim=-1).mean(dim=-1)
+    return scorer_loss(logits, paths, future, residual, lam, mask, temperature)
 
 
 @torch.no_grad()
@@ -453,10 +448,10 @@ def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 
         inputs, xi, residual, future, mask = _batch(cands, idx, choose_free)
         logits = scorer(inputs, xi)  # (B, K)
         paths = DEFAULT_BASIS.positions_torch(xi)  # (B, K, N, 2)
-        dist = path_distance(paths, future) / torch.as_tensor(cands.scale[idx])[:, None]  # (B, K) metres
-        sums["loss"] += float(_loss(logits, xi, residual, future, mask, lam, temperature)) * len(idx)
+        sums["loss"] += float(_loss(logits, paths, residual, future, mask, lam, temperature)) * len(idx)
+        dist = path_distance(paths, future, mask) / torch.as_tensor(cands.scale[idx])[:, None]  # (B, K) metres
         if mask is not None:
-            logits, dist = logits.masked_fill(~mask, float("-inf")), dist.masked_fill(~mask, float("inf"))
+            logits = logits.masked_fill(~mask, float("-inf"))
         top = logits.argmax(dim=1)
         sums["accuracy"] += float((top == dist.argmin(dim=1)).sum())
         sums["hlp"] += float(dist.gather(1, top[:, None]).sum())
@@ -529,7 +524,8 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
             scorer.train()
             inputs, xi, residual, future, mask = _batch(train, rng.integers(0, len(train), config.batch_size),
                                                         config.choose_free)
-            loss = _loss(scorer(inputs, xi), xi, residual, future, mask, config.lam, config.label_temperature)
+            loss = _loss(scorer(inputs, xi), DEFAULT_BASIS.positions_torch(xi), residual, future, mask, config.lam,
+                         config.label_temperature)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(trained, config.grad_clip)
