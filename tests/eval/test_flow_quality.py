@@ -18,9 +18,11 @@ from crowdfm.models.checkpoint import save_model
 from crowdfm.models.encoders import EncoderConfig
 from crowdfm.models.flow import FlowModel, FlowModelConfig
 from crowdfm.models.unet import UNetConfig
+from crowdfm.observation import Observation
+from crowdfm.planning.selection import CostFunction
 from crowdfm.trajectory import DEFAULT_BASIS
 
-ROBOT, TOL = 0.3, 0.1
+COST = CostFunction()  # the default safety model: free at 0.55 m from a pedestrian's centre, 0.3 m from a point
 
 
 def lines(offsets, speed=0.8) -> torch.Tensor:
@@ -31,12 +33,14 @@ def lines(offsets, speed=0.8) -> torch.Tensor:
     return torch.as_tensor(out, dtype=torch.float32)
 
 
-def obstacles(states, radii):
-    """(xy (1, O, N, 2) constant-velocity positions, mask (1, O), radii (O,)) from states (O, 4)."""
-    states = torch.as_tensor(np.asarray(states, np.float32).reshape(-1, 4))
-    times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
-    xy = states[:, None, :2] + states[:, None, 2:] * times[:, None]  # (O, N, 2)
-    return xy[None], torch.ones(1, len(states), dtype=torch.bool), torch.as_tensor(radii, dtype=torch.float32)
+def scene(points=(), peds=()):
+    """The cost function's scene of an observation with these points (P, 2) and pedestrians (M, 4)."""
+    obs = Observation.empty(num_points=max(1, len(points)), num_peds=max(1, len(peds)), goal=(6.0, 0.0))
+    obs.points[: len(points)] = np.reshape(points, (-1, 2))
+    obs.points_mask[: len(points)] = True
+    obs.peds[: len(peds)] = np.reshape(peds, (-1, 4))
+    obs.peds_mask[: len(peds)] = True
+    return COST.scene(obs)
 
 
 @settings(max_examples=25, deadline=None)
@@ -73,23 +77,24 @@ def test_greedy_modes_follows_the_order_like_expert_modes():
 
 def test_distances_of_parallel_lines_have_closed_forms():
     cands, experts = lines([0.0, 1.0, 3.0]), lines([0.9, 2.0])
-    m = candidate_metrics(cands, experts, obstacles(np.zeros((0, 4)), []), ROBOT, TOL, 0.5)
+    m = candidate_metrics(cands, experts, COST, scene(), 0.5)
     assert m["best_of_k"] == pytest.approx(0.1, abs=1e-5)  # |1.0 - 0.9|
     assert m["mean_to_expert"] == pytest.approx((0.9 + 0.1 + 1.0) / 3, abs=1e-5)
     assert m["pairwise"] == pytest.approx((1 + 3 + 2) / 3, abs=1e-5)
     assert m["modes"] == 3 and m["collision_free"] == 1.0 and m["any_free"] == 1.0
-    single = candidate_metrics(cands[:1], experts, obstacles(np.zeros((0, 4)), []), ROBOT, TOL, 0.5)
+    single = candidate_metrics(cands[:1], experts, COST, scene(), 0.5)
     assert single["pairwise"] == 0.0 and single["modes"] == 1
 
 
-def slow_free(coeffs, states, radii) -> np.ndarray:
-    """Per candidate: clearance >= -TOL to every obstacle at every basis time, by loops."""
+def slow_free(coeffs, points, peds) -> np.ndarray:
+    """Per candidate: at every basis time at least 0.3 m from every point and 0.55 m from every pedestrian
+    (constant velocity), by loops."""
     positions = DEFAULT_BASIS.positions(coeffs.numpy().astype(np.float64))  # (K, N, 2)
     free = []
     for p in positions:
-        gaps = [np.hypot(*(p[k] - (s[:2] + s[2:] * t))) - ROBOT - r
-                for s, r in zip(states, radii) for k, t in enumerate(DEFAULT_BASIS.times)]
-        free.append(min(gaps, default=np.inf) >= -TOL)
+        gaps = [np.hypot(*(p[k] - q)) - 0.3 for q in points for k in range(len(p))]
+        gaps += [np.hypot(*(p[k] - (s[:2] + s[2:] * t))) - 0.55 for s in peds for k, t in enumerate(DEFAULT_BASIS.times)]
+        free.append(min(gaps, default=np.inf) >= 0)
     return np.array(free)
 
 
@@ -98,17 +103,17 @@ def slow_free(coeffs, states, radii) -> np.ndarray:
 def test_collision_free_fraction_equals_a_loop(num_obstacles, seed):
     rng = np.random.default_rng(seed)
     cands = lines(rng.uniform(-1.5, 1.5, 6), speed=float(rng.uniform(0.2, 1.0)))
-    states = np.concatenate([rng.uniform([0, -1.5], [4, 1.5], (num_obstacles, 2)), rng.normal(0, 0.3, (num_obstacles, 2))], axis=1)
-    radii = rng.choice([0.1, 0.35], num_obstacles)
-    m = candidate_metrics(cands, cands[:1], obstacles(states, radii), ROBOT, TOL, 0.5)
-    want = slow_free(cands, states, radii)
+    points = rng.uniform([0, -1.5], [4, 1.5], (num_obstacles, 2))
+    peds = np.concatenate([rng.uniform([0, -1.5], [4, 1.5], (num_obstacles, 2)), rng.normal(0, 0.3, (num_obstacles, 2))], axis=1)
+    m = candidate_metrics(cands, cands[:1], COST, scene(points, peds), 0.5)
+    want = slow_free(cands, points, peds)
     assert m["collision_free"] == pytest.approx(want.mean())
     assert m["any_free"] == float(want.any())
 
 
 def test_candidate_metrics_rejects_empty_sets():
     with pytest.raises(DataError, match="expert mode"):
-        candidate_metrics(lines([0.0]), lines([])[:0], obstacles(np.zeros((0, 4)), []), ROBOT, TOL, 0.5)
+        candidate_metrics(lines([0.0]), lines([])[:0], COST, scene(), 0.5)
 
 
 # ------------------------------------------------------------------------------------------- end to end

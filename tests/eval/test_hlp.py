@@ -22,12 +22,12 @@ from crowdfm.models.scorer import Scorer, ScorerConfig
 from crowdfm.models.scorer_checkpoint import load_scorer_meta, save_scorer
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
-from crowdfm.planning.cem import CEMConfig, CEMPlanner
+from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.train.scorer import HUMAN, OBS_KEYS, CandidateSet, TrainScorerConfig, choosable, evaluate, fit_scorer
 from crowdfm.trajectory import DEFAULT_BASIS
 
-ENCODER = EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1)
-TINY_SCORER = ScorerConfig(encoder=ENCODER, d_model=16, traj_channels=16, num_heads=4, num_layers=1)
+from tiny_configs import TINY_ENCODER as ENCODER, TINY_FLOW_ONE_LEVEL, TINY_SCORER
+
 TIMES = DEFAULT_BASIS.times  # (50,)
 K = 8
 
@@ -47,7 +47,7 @@ def write_walkers(path: Path, speeds, frames=np.arange(0, 310, 10)) -> Path:
 def flow_dir(tmp_path_factory) -> Path:
     """A random-init tiny flow, normaliser fitted to straight lines (samples look like paths in metres)."""
     torch.manual_seed(0)
-    model = FlowModel(FlowModelConfig(encoder=ENCODER, unet=UNetConfig(channels=(16,), time_dim=8)))
+    model = FlowModel(TINY_FLOW_ONE_LEVEL)
     rng = np.random.default_rng(0)
     lines = np.stack([DEFAULT_BASIS.straight_line(np.zeros(2), s * np.array([np.cos(a), np.sin(a)]))
                       for s, a in zip(rng.uniform(0.3, 1.5, 128), rng.uniform(-0.6, 0.6, 128))])
@@ -111,8 +111,7 @@ def hand_made_set() -> CandidateSet:
 
 def test_scene_row_on_a_hand_made_case():
     cands = hand_made_set()
-    cem = CEMPlanner(CEMConfig())
-    J, cands.free = cost_and_free(cands, cem)
+    J, cands.free = cost_and_free(cands, CrowdFMConfig().cost_function())
     free = cands.free
     assert free[0].tolist() == [True, True, True, False, True, True, True, True]  # the pedestrian at (2.5, 1)
     assert J[0].argmin() == 0  # the line on the reference is the cheapest
@@ -129,7 +128,7 @@ def test_choose_free_trains_and_measures_the_planners_choice(tmp_path):
     """choose_free: the loss and the validation choose among the collision-free candidates (the planners' rule),
     the scorer still sees all K; without the masks it is an error naming the setting."""
     cands = hand_made_set()
-    _, cands.free = cost_and_free(cands, CEMPlanner(CEMConfig()))
+    _, cands.free = cost_and_free(cands, CrowdFMConfig().cost_function())
     scorer = FixedLogits([0, 1, 2, 9, 0, 0, 5, 0])  # likes candidate 3 (blocked, 1 m off) best, then 6 (2.5 m)
     free = evaluate(scorer, cands, lam=0.0, choose_free=True)
     assert free["hlp"] == pytest.approx(2.5) and free["accuracy"] == 0.0 and free["best_of_k"] == pytest.approx(0, abs=1e-6)

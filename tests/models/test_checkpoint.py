@@ -17,7 +17,8 @@ from crowdfm.models.inputs import observation_batch
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 
-TINY = FlowModelConfig(encoder=EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1), unet=UNetConfig(channels=(16, 32), time_dim=8))
+from tiny_configs import TINY_FLOW as TINY
+
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""CFM loss, OT coupling, Euler sampler and collision guidance, against closed forms and plain loops."""
+"""CFM loss, OT coupling and the Euler sampler, against closed forms and plain loops."""
 
 import itertools
 
@@ -11,17 +11,15 @@ from torch import nn
 
 from crowdfm.errors import ConfigError
 from crowdfm.models.encoders import EncoderConfig
-from crowdfm.models.flow import (
-    CollisionGuidance, Context, FlowModel, FlowModelConfig, GuidanceConfig, cfm_loss, conditional_path,
-    ot_permutation, sample,
-)
+from crowdfm.models.flow import Context, FlowModel, FlowModelConfig, cfm_loss, conditional_path, ot_permutation, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.normalizer import Normalizer
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.trajectory import DEFAULT_BASIS
 
-TINY = FlowModelConfig(encoder=EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1), unet=UNetConfig(channels=(16, 32), time_dim=8))
+from tiny_configs import TINY_FLOW as TINY
+
 
 
 class FieldModel(nn.Module):
@@ -125,77 +123,30 @@ def test_euler_steps_a_time_dependent_field():
     torch.testing.assert_close(out[0], z0 + 3 / 8)
 
 
-def scene(points=((2.0, 0.0), (2.0, 0.2), (2.0, -0.2)), peds=((3.5, 0.5, 0.0, -0.1),)) -> Observation:
+def scene() -> Observation:
     obs = Observation.empty(goal=(5.0, 0.0))
-    obs.points[: len(points)] = points
-    obs.points_mask[: len(points)] = True
-    obs.peds[: len(peds)] = peds
-    obs.peds_mask[: len(peds)] = True
+    obs.points[:3] = ((2.0, 0.0), (2.0, 0.2), (2.0, -0.2))
+    obs.points_mask[:3] = True
+    obs.peds[0] = (3.5, 0.5, 0.0, -0.1)
+    obs.peds_mask[0] = True
     return obs
 
 
-def loop_hinge(coeffs: np.ndarray, obs: Observation, d_safe: float) -> float:
-    """Slow reference: mean_k max(0, d_safe^2 - min_m ||p_k - o_m(t_k)||^2)."""
-    pos = DEFAULT_BASIS.positions(coeffs)
-    total = 0.0
-    for k, t in enumerate(DEFAULT_BASIS.times):
-        best = np.inf
-        for p, m in zip(obs.points, obs.points_mask):
-            if m:
-                best = min(best, float(np.sum((pos[k] - p) ** 2)))
-        for q, m in zip(obs.peds, obs.peds_mask):
-            if m:
-                best = min(best, float(np.sum((pos[k] - (q[:2] + q[2:] * t)) ** 2)))
-        total += max(0.0, d_safe**2 - best)
-    return total / len(DEFAULT_BASIS.times)
+def test_sample_subtracts_the_guidance_correction():
+    """sample() subtracts guidance(z, normalizer, K) from the velocity at every step: with a constant correction
+    g and a zero field, z1 = z0 - g (Euler over [0, 1])."""
+    model = FieldModel(lambda z, tau, ctx: torch.zeros_like(z))
+    context = Context(torch.zeros(2, 1, 4, dtype=torch.float64), torch.zeros(2, 4, dtype=torch.float64))
+    seen = []
 
+    def guidance(z, normalizer, k):
+        seen.append((z.shape, k, normalizer is model.normalizer))
+        return torch.full_like(z, 0.25)
 
-def test_guidance_cost_matches_loop_and_handles_empty_scenes():
-    rng = np.random.default_rng(4)
-    observations = [scene(), Observation.empty()]
-    inputs = observation_batch(observations)
-    guidance = CollisionGuidance(GuidanceConfig(d_safe=0.8), inputs)
-    line = DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0))
-    coeffs = line + rng.normal(size=(2, 3, 2, 11)) * 0.2  # (B, K, 2, 11)
-    cost = guidance.cost(torch.as_tensor(coeffs, dtype=torch.float32))
-    assert cost.shape == (2, 3)
-    for k in range(3):
-        assert float(cost[0, k]) == pytest.approx(loop_hinge(coeffs[0, k], observations[0], 0.8), rel=1e-4, abs=1e-6)
-    assert cost[1].eq(0).all()
-    assert cost[0].gt(0).all()
-
-
-def test_guidance_gradient_matches_finite_differences():
-    inputs = {k: v.double() if v.is_floating_point() else v for k, v in observation_batch([scene()]).items()}
-    guidance = CollisionGuidance(GuidanceConfig(d_safe=0.8), inputs)
-    norm = Normalizer().double()
-    norm.xi_mean.copy_(torch.as_tensor(DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0))))
-    norm.xi_std.fill_(0.3)
-    z = torch.randn((2, 2, 11), generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.3
-    grad = guidance.gradient(z, norm, 2)
-    f = lambda zz: float(guidance.cost(norm.denormalize_xi(zz).unflatten(0, (1, 2))).sum())  # noqa: E731
-    eps = 1e-6
-    for idx in [(0, 0, 5), (1, 1, 4), (0, 1, 7), (1, 0, 10)]:
-        dz = torch.zeros_like(z)
-        dz[idx] = eps
-        assert float(grad[idx]) == pytest.approx((f(z + dz) - f(z - dz)) / (2 * eps), rel=1e-4, abs=1e-8)
-
-
-def test_guidance_lowers_collision_cost_of_samples():
-    """A flow (untrained network, data mean through the obstacles) sampled with and without guidance."""
-    torch.manual_seed(0)
-    model = FlowModel(TINY).eval()
-    model.normalizer.xi_mean.copy_(torch.as_tensor(DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0))))
-    model.normalizer.xi_std.fill_(0.3)
-    inputs = observation_batch([scene()])
-    context = model.encode(inputs)
-    guidance = CollisionGuidance(GuidanceConfig(scale=300.0, d_safe=0.8), inputs)
-    plain = sample(model, context, 32, generator=torch.Generator().manual_seed(1))
-    guided = sample(model, context, 32, generator=torch.Generator().manual_seed(1), guidance=guidance)
-    before, after = guidance.cost(plain).mean(), guidance.cost(guided).mean()
-    assert float(after) < 0.5 * float(before)
-    off = sample(model, context, 32, generator=torch.Generator().manual_seed(1), guidance=CollisionGuidance(GuidanceConfig(scale=0.0), inputs))
-    torch.testing.assert_close(off, plain)  # lambda = 0 turns guidance off
+    out = sample(model, context, 3, steps=4, generator=torch.Generator().manual_seed(2), guidance=guidance)
+    z0 = torch.randn((6, 2, 11), generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    torch.testing.assert_close(out, (z0 - 0.25).reshape(2, 3, 2, 11))
+    assert seen == [((6, 2, 11), 3, True)] * 4
 
 
 def test_flow_model_velocity_and_loss_are_finite_without_obstacles():
@@ -220,27 +171,7 @@ def test_errors_name_the_argument():
         sample(model, model.encode(batch), 0, generator=torch.Generator())
     with pytest.raises(ConfigError, match="steps"):
         sample(model, model.encode(batch), 2, steps=0, generator=torch.Generator())
-    with pytest.raises(ConfigError, match="scale"):
-        GuidanceConfig(scale=-1.0)
     with pytest.raises(ConfigError, match="unknown fields \\['widht'\\]"):
         FlowModelConfig.from_dict({"unet": {"widht": 3}})
 
 
-@pytest.mark.parametrize("scenes", ["batched", "single", "single_empty"])
-def test_closed_form_guidance_gradient_equals_autograd(scenes):
-    """Batched contexts (masked slots at inf) and one context (only its active slots kept)."""
-    observations = {"batched": [scene(), Observation.empty()], "single": [scene()],
-                    "single_empty": [Observation.empty()]}[scenes]
-    inputs = {k: v.double() if v.is_floating_point() else v for k, v in observation_batch(observations).items()}
-    B = len(observations)
-    guidance = CollisionGuidance(GuidanceConfig(d_safe=0.8), inputs)
-    norm = Normalizer().double()
-    norm.xi_mean.copy_(torch.as_tensor(DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0))))
-    norm.xi_std.fill_(0.3)
-    z = torch.randn((B * 5, 2, 11), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
-    closed, auto = guidance.gradient(z, norm, 5), guidance.gradient_autograd(z, norm, 5)
-    torch.testing.assert_close(closed, auto, rtol=1e-9, atol=1e-12)
-    if scenes != "single_empty":
-        assert closed[:5].abs().sum() > 0  # the scene pushes
-    if scenes != "single":
-        assert closed[-5:].abs().sum() == 0  # the empty scene pushes nothing

@@ -20,8 +20,8 @@ from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 
-ENCODER = EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1)
-TINY = ScorerConfig(encoder=ENCODER, d_model=16, traj_channels=16, num_heads=4, num_layers=1)
+from tiny_configs import TINY_ENCODER as ENCODER, TINY_FLOW_ONE_LEVEL, TINY_SCORER as TINY
+
 
 
 def crowded() -> Observation:
@@ -91,7 +91,7 @@ def test_bad_folders_and_configs_are_refused_clearly(saved, tmp_path):
     with pytest.raises(CheckpointError, match="no config.json in scorer checkpoint folder .*nowhere"):
         load_scorer(tmp_path / "nowhere")
     torch.manual_seed(0)
-    flow_dir = save_model(FlowModel(FlowModelConfig(encoder=ENCODER, unet=UNetConfig(channels=(16,), time_dim=8))),
+    flow_dir = save_model(FlowModel(TINY_FLOW_ONE_LEVEL),
                           tmp_path / "flow")
     with pytest.raises(CheckpointError, match="format must be 'crowdfm.scorer/1', got 'crowdfm.flow/1'"):
         load_scorer(flow_dir)
@@ -114,7 +114,7 @@ def test_crowdfm_planner_selects_with_a_saved_scorer(saved, tmp_path):
     """selector='scorer': the plan is the top-logit candidate among the collision-free ones."""
     scorer, folder = saved
     torch.manual_seed(0)
-    flow_dir = save_model(FlowModel(FlowModelConfig(encoder=ENCODER, unet=UNetConfig(channels=(16,), time_dim=8))),
+    flow_dir = save_model(FlowModel(TINY_FLOW_ONE_LEVEL),
                           tmp_path / "flow")
     config = CrowdFMConfig(checkpoint=str(flow_dir), num_samples=8, steps=2, selector="scorer", scorer_checkpoint=str(folder))
     cost = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=8, steps=2))

@@ -7,11 +7,13 @@ import pytest
 import torch
 
 from crowdfm.models.checkpoint import load_model
-from crowdfm.models.flow import CollisionGuidance, GuidanceConfig, sample
+from crowdfm.models.flow import sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
 from crowdfm.models.scorer_checkpoint import load_scorer
-from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW, SHIPPED_SCORER
+from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW, SHIPPED_SCORER, CrowdFMConfig
+from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
+from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.trajectory import DEFAULT_BASIS
 
 GOLDEN = {  # guidance scale -> end points (K=4, 2) of the samples for generator seed 0
@@ -28,7 +30,9 @@ def golden_endpoints(scale: float) -> np.ndarray:
     obs.peds_mask[0] = True
     model = load_model(SHIPPED_FLOW).eval()
     inputs = observation_batch([obs])
-    guidance = CollisionGuidance(GuidanceConfig(scale=scale), inputs) if scale else None
+    config = CrowdFMConfig(guidance=GuidanceConfig(scale=scale))
+    near = build_obstacles(obs, config.guidance.max_points, None)  # as the planner builds its guidance
+    guidance = CollisionGuidance(config.guidance, near, config.safety.distance(near, "guidance", config.robot)) if scale else None
     xi = sample(model, model.encode(inputs), 4, steps=5, generator=torch.Generator().manual_seed(0), guidance=guidance)
     return xi[0, :, :, -1].numpy()
 

@@ -142,7 +142,7 @@ def test_expert_modes_are_distinct_and_collision_free():
 
 
 @pytest.mark.parametrize("field,value", [("num_samples", 0), ("num_elites", 500), ("temperature", 0.0),
-                                         ("mean_rate", 1.5), ("w_goal", -1.0), ("oversample", 0)])
+                                         ("mean_rate", 1.5), ("cost", 1.0), ("oversample", 0)])
 def test_config_validation(field, value):
     with pytest.raises(ConfigError, match=field):
         CEMConfig(**{field: value})

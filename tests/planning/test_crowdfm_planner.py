@@ -9,7 +9,9 @@ import torch
 from crowdfm.errors import CheckpointError, CrowdFMError
 from crowdfm.models.checkpoint import save_model
 from crowdfm.models.encoders import EncoderConfig
-from crowdfm.models.flow import CollisionGuidance, FlowModel, FlowModelConfig, GuidanceConfig
+from crowdfm.models.flow import FlowModel, FlowModelConfig
+from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
+from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
@@ -39,7 +41,8 @@ def checkpoint(tmp_path_factory) -> str:
 
 
 def planner(name: str, checkpoint: str, **changes):
-    return make_planner(name, config=CrowdFMConfig(checkpoint=checkpoint, num_samples=K, steps=3, **changes))
+    """The registered variant `name` (its own projection/guidance/selector) with these fields changed."""
+    return make_planner(name, checkpoint=checkpoint, num_samples=K, steps=3, **changes)
 
 
 def crowded(seed: int = 0) -> Observation:
@@ -172,7 +175,8 @@ def test_guidance_lowers_the_collision_cost_of_the_candidates(checkpoint):
     obs.peds[:3] = [[2.0, 0.8, 0.0, -0.2], [3.0, -0.6, 0.0, 0.1], [1.5, 0.3, 0.2, 0.0]]
     obs.peds_mask[:3] = True
     config = GuidanceConfig()
-    cost = CollisionGuidance(config, observation_batch([obs])).cost
+    near = build_obstacles(obs, config.max_points, None)
+    cost = CollisionGuidance(config, near, CrowdFMConfig().safety.distance(near, "guidance", CrowdFMConfig().robot)).cost
     guided = planner("cfm", checkpoint, guidance=config).plan(obs).candidates
     plain = planner("cfm-noguide", checkpoint).plan(obs).candidates
     l_guided = cost(torch.as_tensor(guided)[None])[0]  # (K,)
@@ -184,3 +188,27 @@ def test_guidance_lowers_the_collision_cost_of_the_candidates(checkpoint):
     weaker = planner("cfm", checkpoint, guidance=GuidanceConfig(scale=30.0)).plan(obs).candidates
     l_strong, l_weak = (float(cost(torch.as_tensor(c)[None]).mean()) for c in (stronger, weaker))
     assert l_strong < float(l_guided.mean()) < l_weak < float(l_plain.mean())  # monotone in lambda
+
+
+def test_selector_cost_selects_by_the_cost_function_by_every_route(checkpoint):
+    """`crowdfm` configured with selector="cost" ranks by J, whether the config, a keyword or the command
+    line's --planner-config says so; its default is the scorer."""
+    from crowdfm.eval.runner import build_planner
+
+    obs = crowded()
+    routes = {
+        "config": make_planner("crowdfm", config=CrowdFMConfig(checkpoint=checkpoint, num_samples=K, steps=3)),
+        "keyword": make_planner("crowdfm", checkpoint=checkpoint, num_samples=K, steps=3, selector="cost"),
+        "command line": build_planner("crowdfm", {"checkpoint": checkpoint, "num_samples": K, "steps": 3,
+                                                  "selector": "cost"}),
+    }
+    for route, p in routes.items():
+        assert p.config.selector == "cost" and p.scorer is None, route
+        p.reset()
+        plan = p.plan(obs)
+        p.reset()  # the same noise again: the same candidates and residuals
+        xi, residual, _ = p.candidates(obs.sanitized())
+        J = p.cost.score(xi, residual, p.cost.scene(obs.sanitized()))
+        np.testing.assert_allclose(plan.candidates, xi.numpy(), err_msg=route)
+        np.testing.assert_allclose(plan.costs, J.numpy(), rtol=1e-6, err_msg=route)
+    assert make_planner("crowdfm", checkpoint=checkpoint).config.selector == "scorer"

@@ -10,7 +10,10 @@ from hypothesis import strategies as st
 
 from crowdfm.errors import ConfigError, CrowdFMError
 from crowdfm.planning.projection import Projection, ProjectionConfig
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import BernsteinBasis
+
+ROBOT = RobotSpec()
 
 BASIS = BernsteinBasis(num_samples=20)  # fewer times keeps the slow reference quick
 
@@ -28,7 +31,7 @@ def ref_alpha_d(cfg, basis, c, obstacles, mask, radii):
     for j in range(len(obstacles)):
         if not mask[j]:
             continue
-        a = b = cfg.robot_radius + radii[j]
+        a = b = radii[j]  # the circle radius: robot radius + body + margin
         tj, rj = np.zeros((len(x), 2)), np.zeros((len(x), 2))
         for k, t in enumerate(basis.times):
             ox, oy = obstacles[j, 0] + obstacles[j, 2] * t, obstacles[j, 1] + obstacles[j, 3] * t
@@ -43,10 +46,10 @@ def ref_alpha_d(cfg, basis, c, obstacles, mask, radii):
     tv, ta = np.zeros_like(v), np.zeros_like(acc)
     for k in range(len(v)):
         alpha_v = math.atan2(v[k, 1], v[k, 0])
-        d_v = min(cfg.v_max, math.hypot(v[k, 0], v[k, 1]))
+        d_v = min(ROBOT.v_max, math.hypot(v[k, 0], v[k, 1]))
         tv[k] = (d_v * math.cos(alpha_v), d_v * math.sin(alpha_v))
         alpha_a = math.atan2(acc[k, 1], acc[k, 0])
-        d_a = min(cfg.a_max, math.hypot(acc[k, 0], acc[k, 1]))
+        d_a = min(ROBOT.a_max, math.hypot(acc[k, 0], acc[k, 1]))
         ta[k] = (d_a * math.cos(alpha_a), d_a * math.sin(alpha_a))
     r_v, r_a = v - tv, acc - ta
     norm = lambda r: math.sqrt(sum(float(np.sum(np.square(e))) for e in r))  # noqa: E731
@@ -100,7 +103,7 @@ def random_problem(rng, B, O, basis=BASIS, dtype=torch.float64):
     vel = rng.normal(0, 0.5, size=(O, 2)) * (rng.random((O, 1)) < 0.5)
     obstacles = np.concatenate([xy, vel], axis=1)[None]
     mask = rng.random((1, O)) < 0.8
-    radii = rng.uniform(0.0, 0.4, size=O)
+    radii = 0.3 + rng.uniform(0.0, 0.4, size=O)  # the robot's 0.3 m plus a body
     t = lambda a: torch.tensor(a, dtype=dtype)  # noqa: E731
     return t(coeffs), t(init), t(obstacles), torch.tensor(mask), t(radii)
 
@@ -128,7 +131,7 @@ def test_per_sample_obstacles_and_masks_match_reference():
     coeffs, init, _, _, _ = random_problem(rng, B, O)
     obstacles = torch.tensor(np.concatenate([rng.uniform(0, 4, (B, O, 2)), rng.normal(0, 0.3, (B, O, 2))], 2))
     mask = torch.tensor([[True, True, True, True], [True, False, True, False], [False] * 4])
-    radii = torch.tensor(rng.uniform(0, 0.3, (B, O)))
+    radii = torch.tensor(0.3 + rng.uniform(0, 0.3, (B, O)))
     out, residual, _ = Projection(cfg, BASIS).project(coeffs, init, obstacles, mask, radii)
     for b in range(B):
         c_ref, r_ref = ref_project(cfg, BASIS, coeffs[b].numpy(), init[0].numpy(), obstacles[b].numpy(),
@@ -152,7 +155,7 @@ def test_equal_counts_on_different_slots_and_per_sample_obstacles_match_referenc
     else:
         mask = torch.tensor([[True, False, True, False, True], [False, True, True, True, False],
                              [True, True, False, False, True]])
-    radii = torch.tensor(rng.uniform(0, 0.3, (B, O)))
+    radii = torch.tensor(0.3 + rng.uniform(0, 0.3, (B, O)))
     out, residual, _ = Projection(cfg, BASIS).project(coeffs, init, obstacles, mask, radii)
     for b in range(B):
         c_ref, r_ref = ref_project(cfg, BASIS, coeffs[b].numpy(), init[0].numpy(), obstacles[b].numpy(),
@@ -169,9 +172,9 @@ def test_point_on_obstacle_centre_is_pushed_along_x():
     init[0, 1, 0] = 0.5
     obstacles = torch.zeros(1, 1, 4, dtype=torch.float64)  # at the robot's start: w = 0 at t = 0
     out, residual, _ = Projection(cfg, BASIS).project(coeffs, init, obstacles, torch.ones(1, 1, dtype=bool),
-                                                      torch.zeros(1, dtype=torch.float64))
+                                                      torch.full((1,), 0.3, dtype=torch.float64))
     c_ref, r_ref = ref_project(cfg, BASIS, coeffs[0].numpy(), init[0].numpy(), obstacles[0].numpy(),
-                               np.ones(1, bool), np.zeros(1))
+                               np.ones(1, bool), np.full(1, 0.3))
     np.testing.assert_allclose(out[0].numpy(), c_ref, atol=1e-9)
     assert residual.item() == pytest.approx(r_ref, abs=1e-9)
 
@@ -270,7 +273,7 @@ def test_obstacle_ahead_is_avoided():
     obstacles = torch.tensor([[[1.5, 0.05, 0.0, 0.0]]])
     cfg = ProjectionConfig(iterations=50)
     out, residual, info = Projection(cfg, BASIS).project(coeffs, init, obstacles, torch.ones(1, 1, dtype=bool),
-                                                         torch.tensor([0.1]))
+                                                         torch.tensor([0.4]))
     before = np.linalg.norm(BASIS.positions(coeffs[0].numpy()) - [1.5, 0.05], axis=1).min()
     after = np.linalg.norm(BASIS.positions(out[0].numpy()) - [1.5, 0.05], axis=1).min()
     assert before < 0.1 and after > 0.3
@@ -328,8 +331,8 @@ def test_bad_input_names_the_argument():
         Projection(ProjectionConfig(free_end=False), BASIS).project(coeffs, init, obstacles, mask, radii)
 
 
-@pytest.mark.parametrize("field,value", [("iterations", 0), ("rho", 0.0), ("v_max", float("nan")),
-                                         ("point_radius", -0.1), ("num_static", 2.5)])
+@pytest.mark.parametrize("field,value", [("iterations", 0), ("rho", 0.0), ("rho", float("nan")),
+                                         ("num_dynamic", -1), ("num_static", 2.5)])
 def test_config_validation(field, value):
     with pytest.raises(ConfigError, match=field):
         ProjectionConfig(**{field: value})

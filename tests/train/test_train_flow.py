@@ -18,7 +18,8 @@ from crowdfm.train import flow as train_module
 from crowdfm.train.flow import TrainFlowConfig, collate, fit_flow, train_flow
 from crowdfm.trajectory import DEFAULT_BASIS
 
-TINY = FlowModelConfig(encoder=EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1), unet=UNetConfig(channels=(16, 32), time_dim=8))
+from tiny_configs import TINY_FLOW as TINY
+
 FORWARD = DEFAULT_BASIS.straight_line((0, 0), (0.8, 0.0)).astype(np.float32)
 LEFT = DEFAULT_BASIS.fit(np.stack([np.sin(DEFAULT_BASIS.tau) * 2.5, (1 - np.cos(DEFAULT_BASIS.tau)) * 2.5], axis=1)).astype(np.float32)
 

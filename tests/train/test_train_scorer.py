@@ -25,14 +25,13 @@ from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.train import scorer as train_module
 from crowdfm.train.scorer import (
-    HUMAN, OBS_KEYS, CandidateConfig, CandidateSet, TrainScorerConfig, _candidates_of, evaluate, fit_scorer,
+    HUMAN, OBS_KEYS, CandidateConfig, CandidateSet, TrainScorerConfig, candidate_planner, evaluate, fit_scorer,
     generate_candidates, load_flow, path_distance, split_by_person, train_scorer,
 )
 from crowdfm.trajectory import DEFAULT_BASIS
 
-ENCODER = EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1)
-TINY_FLOW = FlowModelConfig(encoder=ENCODER, unet=UNetConfig(channels=(16,), time_dim=8))
-TINY_SCORER = ScorerConfig(encoder=ENCODER, d_model=16, traj_channels=16, num_heads=4, num_layers=1)
+from tiny_configs import TINY_ENCODER as ENCODER, TINY_FLOW_ONE_LEVEL as TINY_FLOW, TINY_SCORER
+
 K = 8
 FAST = CandidateConfig(num_candidates=K, flow_steps=2, stride=3)
 
@@ -181,7 +180,7 @@ def test_candidates_are_the_planners(flow, flow_dir, tmp_path):
     config = CandidateConfig(num_candidates=K, flow_steps=3)
     scaled = s.observation.scaled(config.scale(np.linalg.norm(s.observation.velocity)))
     assert np.linalg.norm(scaled.velocity) == pytest.approx(1.0, rel=1e-5)
-    xi, residual = _candidates_of(flow[0], scaled, config, torch.Generator().manual_seed(3))
+    xi, residual, _ = candidate_planner(flow[0], config).candidates(scaled.sanitized(), torch.Generator().manual_seed(3))
     assert xi.shape == (K, 2, 11) and residual.shape == (K,)
     plan = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=K, steps=3, seed=3)).plan(scaled)
     np.testing.assert_allclose(xi, plan.candidates, atol=1e-6)
@@ -217,7 +216,7 @@ def test_generation_caches_resumes_and_does_not_depend_on_chunking(flow, tmp_pat
         np.testing.assert_array_equal(resumed.arrays()[key], value, err_msg=key)
 
     # a complete cache is read back without touching the flow; other settings get another folder
-    monkeypatch.setattr(train_module, "_candidates_of", lambda *a: pytest.fail("the cache was not used"))
+    monkeypatch.setattr(train_module, "candidate_planner", lambda *a: pytest.fail("the cache was not used"))
     again = generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
     np.testing.assert_array_equal(again.candidates, whole.candidates)
     monkeypatch.undo()

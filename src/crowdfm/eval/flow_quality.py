@@ -9,9 +9,9 @@ sample), through the registered planners themselves, so what is measured is what
 
 and the stored expert modes are scored alike as a reference. Per sample and pipeline:
 
-    collision_free  fraction of the K candidates whose clearance to every LiDAR point and every pedestrian
-                    (constant-velocity prediction) stays >= -safety_tolerance over the horizon (`CEMPlanner.
-                    collision_free`'s test, with `crowdfm.planning.costs.min_clearance`)
+    collision_free  fraction of the K candidates that keep the safety model's "free" distance from every LiDAR
+                    point and every pedestrian (constant-velocity prediction) over the horizon: the planners'
+                    own test (`crowdfm.planning.selection.CostFunction.collision_free`)
     any_free        1 when at least one candidate is collision-free (the planner then reports safe=True)
     best_of_k       min over candidates and expert modes of the mean waypoint distance, m
     mean_to_expert  mean over candidates of the distance to the nearest expert mode, m
@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -37,12 +38,11 @@ from crowdfm.data.dataset import ExpertDataset
 from crowdfm.data.store import OBSERVATION_FIELDS
 from crowdfm.errors import ConfigError, DataError
 from crowdfm.models.checkpoint import atomic_write
-from crowdfm.models.flow import GuidanceConfig
 from crowdfm.observation import Observation
-from crowdfm.planning import costs
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
-from crowdfm.planning.obstacles import build_obstacles
+from crowdfm.planning.guidance import GuidanceConfig
+from crowdfm.planning.selection import CostFunction, Scene
 from crowdfm.trajectory import DEFAULT_BASIS
 
 PIPELINES = {"no guidance": "cfm-noguide", "guidance": "cfm", "guidance + projection": "crowdfm-cost"}
@@ -66,19 +66,18 @@ def greedy_modes(distance: np.ndarray, radius: float) -> int:
     return len(opened)
 
 
-def candidate_metrics(coeffs: torch.Tensor, experts: torch.Tensor, obstacles: tuple, robot_radius: float,
-                      tolerance: float, mode_radius: float) -> dict[str, float]:
+def candidate_metrics(coeffs: torch.Tensor, experts: torch.Tensor, cost: CostFunction, scene: Scene,
+                      mode_radius: float) -> dict[str, float]:
     """The module docstring's metrics of one sample's candidates.
 
-    coeffs (K, 2, n+1) candidates and experts (M >= 1, 2, n+1) expert modes, ego frame; obstacles = (xy (1, O, N, 2)
-    positions over the basis times, mask (1, O), radii (O,)) as `CEMPlanner` builds them for its costs.
+    coeffs (K, 2, n+1) candidates and experts (M >= 1, 2, n+1) expert modes, ego frame; `scene` of the sample's
+    observation (`cost.scene`), whose collision-free test is the planners'.
     """
     if len(coeffs) == 0 or len(experts) == 0:
         raise DataError(f"candidate_metrics needs >= 1 candidate and >= 1 expert mode, got {len(coeffs)} and {len(experts)}")
     positions = DEFAULT_BASIS.positions_torch(coeffs.float())  # (K, N, 2)
     expert_positions = DEFAULT_BASIS.positions_torch(experts.float())  # (M, N, 2)
-    xy, mask, radii = obstacles
-    free = costs.min_clearance(positions, xy, mask, radii, robot_radius) >= -tolerance  # (K,)
+    free = cost.collision_free(coeffs.float(), scene)[0]  # (K,)
     to_expert = mean_waypoint_distance(positions, expert_positions)  # (K, M)
     pairs = mean_waypoint_distance(positions, positions)  # (K, K)
     k = len(coeffs)
@@ -106,7 +105,6 @@ def eval_flow(
     steps: int = 5,
     seed: int = 0,
     guidance_scale: float = 100.0,
-    d_safe: float = 0.6,
     mode_radius: float = 0.5,
     val_fraction: float = 0.1,
     split_seed: int = 0,
@@ -123,7 +121,6 @@ def eval_flow(
         steps: Euler steps of the flow ODE.
         seed: seed of the subset choice and of the noise (one torch seed per sample, shared by the pipelines).
         guidance_scale: lambda of the collision-cost guidance of the guided pipelines.
-        d_safe: safety distance of the guidance hinge, m.
         mode_radius: distance that separates two modes in the mode count, m.
         val_fraction: share of episodes held out (must match training to evaluate on unseen episodes).
         split_seed: seed of the train/validation split (must match training).
@@ -139,21 +136,19 @@ def eval_flow(
     rng = np.random.default_rng(seed)
     indices = np.sort(rng.choice(len(dataset), size=samples, replace=False)) if len(dataset) > samples else np.arange(len(dataset))
 
-    config = CrowdFMConfig(checkpoint=checkpoint, num_samples=num_candidates, steps=steps,
-                           guidance=GuidanceConfig(scale=guidance_scale, d_safe=d_safe))
-    planners = {row: make_planner(name, config=config) for row, name in PIPELINES.items()}
-    cost = next(iter(planners.values())).config.cost  # every pipeline shares the cost configuration
+    common = {"checkpoint": checkpoint, "num_samples": num_candidates, "steps": steps}
+    guided = {"guidance": GuidanceConfig(scale=guidance_scale)}
+    planners = {row: make_planner(name, **common, **({} if name == "cfm-noguide" else guided))
+                for row, name in PIPELINES.items()}
+    cost = CrowdFMConfig().cost_function()  # every pipeline's cost function and safety model (the default)
     per_sample: dict[str, list[dict]] = {row: [] for row in [*PIPELINES, EXPERT]}
     plan_ms: dict[str, list[float]] = {row: [] for row in PIPELINES}
-    times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)  # (N,)
     for index in tqdm(indices, disable=not progress, desc="eval-flow", dynamic_ncols=True):
         item = dataset[int(index)]
         obs = Observation.from_dict({k: item[k].numpy() for k in OBSERVATION_FIELDS})
         experts = item["expert_coeffs"][item["expert_mask"]]  # (M, 2, n+1)
-        found = build_obstacles(obs, None, None, cost.projection.point_radius, cost.projection.ped_radius)
-        obstacles = (found.predict(times)[None], found.mask[None], found.radii)
-        score = lambda c: candidate_metrics(c, experts, obstacles, cost.projection.robot_radius,  # noqa: E731
-                                            cost.safety_tolerance, mode_radius)
+        scene = cost.scene(obs.sanitized())
+        score = lambda c: candidate_metrics(c, experts, cost, scene, mode_radius)  # noqa: E731
         for row, planner in planners.items():
             planner.generator.manual_seed(_sample_seed(seed, int(index)))
             plan = planner.plan(obs)
@@ -167,7 +162,7 @@ def eval_flow(
     result = {
         "data": str(data), "checkpoint": checkpoint, "split": "val", "samples": len(indices),
         "split_size": len(dataset), "num_candidates": num_candidates, "steps": steps, "seed": seed,
-        "guidance": {"scale": guidance_scale, "d_safe": d_safe}, "mode_radius": mode_radius,
+        "guidance": {"scale": guidance_scale}, "safety": asdict(cost.safety), "mode_radius": mode_radius,
         "pipelines": PIPELINES, "summary": summary,
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
                     "threads": torch.get_num_threads()},
@@ -184,7 +179,7 @@ def format_table(result: dict) -> str:
     """The summary as a text table (means over the evaluated samples)."""
     lines = [f"flow quality on {result['samples']} validation samples of {result['data']}: K = "
              f"{result['num_candidates']}, {result['steps']} Euler steps, guidance lambda = "
-             f"{result['guidance']['scale']}, d_safe = {result['guidance']['d_safe']} m; means over samples",
+             f"{result['guidance']['scale']}; means over samples",
              f"{'pipeline':<24} {'coll.-free':>10} {'any free':>8} {'best-of-K':>9} {'to expert':>9} "
              f"{'pairwise':>8} {'modes':>6} {'plan ms':>8}"]
     lines.append("-" * len(lines[-1]))

@@ -7,12 +7,12 @@ a chosen trajectory P_c and what the person did, P_h; lower is more human-like. 
 location, `crowdfm.data.human.scene_name`) we report the mean over its samples of:
 
     scorer             the learned scorer's choice
-    cost               the cost function's choice: the `cem` expert's J (as `crowdfm-cost` selects)
+    cost               the cost function's choice: J of the `crowdfm` planners' configuration (as `crowdfm-cost`)
     constant_velocity  the person's current velocity extrapolated over the horizon (no candidates)
     best_of_k          the candidate closest to the person: the floor any selector of these candidates reaches
 
 Scorer and cost choose as the `crowdfm` planners do: collision-free candidates first (against every point and
-pedestrian predicted at constant velocity, robot radius and tolerance of the default `CEMConfig`), then by
+pedestrian predicted at constant velocity, by the planners' safety model `CrowdFMConfig().safety`), then by
 score. Candidates, the cost function and the scorer all work in each sample's speed-scaled world, in which the
 person walks at the robot's speed (`crowdfm.train.scorer`, "Human speed"): the cost function is the planner's,
 unchanged, and so is its reference speed there. Every selector picks from the same cached candidate sets (the
@@ -42,7 +42,7 @@ from crowdfm.models.checkpoint import WEIGHTS_FILE, atomic_write
 from crowdfm.models.scorer import Scorer, ScorerConfig
 from crowdfm.models.scorer_checkpoint import load_scorer
 from crowdfm.paths import WEIGHTS_DIR
-from crowdfm.planning.cem import CEMConfig, CEMPlanner
+from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.train.scorer import (
     CandidateConfig, CandidateSet, TrainScorerConfig, choosable, cost_and_free, fit_scorer, load_candidates, load_flow,
     split_by_person,
@@ -151,7 +151,7 @@ def hlp(
                                  speed_reference=speed_reference, seed=seed)
     cands = load_candidates(tuple(human), flow_model, fingerprint, candidates, cache or out_dir / "cache", progress)
     scenes = list(dict.fromkeys(cands.scene.tolist()))  # in file order
-    J, cands.free = cost_and_free(cands, CEMPlanner(CEMConfig()))
+    J, cands.free = cost_and_free(cands, CrowdFMConfig().cost_function())
     table = {}
     if leave_one_out:
         if len(scenes) < 2:

@@ -11,17 +11,17 @@ One cycle:
    reference, offset by N(0, end_std); plus smooth Gaussian perturbations of the coefficients; of `oversample`
    times as many drawn, those of lowest J before projection are kept (PRIEST's filter). With a warm start,
    `warm_fraction` of the samples are the previous plan (shifted, see `_shift`) plus perturbations.
-4. `iterations` times: project every sample (init = (0, 0), obs.velocity, obs.acceleration), score it
-       J = residual + w_smoothness (||xddot|| + ||yddot||) + w_track path deviation from the reference
-           + w_goal ||end - reference end|| + w_collision ||max(0, 1 - dist^2/a^2)||,
+4. `iterations` times: project every sample (init = (0, 0), obs.velocity, obs.acceleration), score it by the
+   cost function J (`crowdfm.planning.selection`: residual, smoothness, path deviation from the reference line,
+   distance of the end to the reference end, collision hinge),
    keep the `num_elites` lowest J (PRIEST keeps the lowest residuals and then scores them; but J contains the
    residual, the residual is exactly 0 for every sample that meets all constraints, and with a free end point
    the samples that stop short of an obstacle are the feasible ones, so ranking by residual picks stoppers),
    refit a Gaussian over the 22 coefficients with weights exp(-(J - min J) / temperature), smooth it
    (mu <- (1 - mean_rate) mu + mean_rate mu_new, the same for the covariance), and replace the non-elites by
    the best (by J before projection) of `oversample` times as many samples from it.
-5. The final elites are the candidates: collision-free ones first (clearance >= -safety_tolerance over the
-   whole horizon against every obstacle), each group by J; the first is chosen. `safe` is False when none
+5. The final elites are the candidates: collision-free ones first (the safety model's "free" distance kept over
+   the whole horizon from every obstacle), each group by J; the first is chosen. `safe` is False when none
    is collision-free (the controller then brakes).
 """
 
@@ -35,10 +35,11 @@ import torch
 
 from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
-from crowdfm.planning import costs
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.obstacles import build_obstacles
-from crowdfm.planning.projection import Projection, ProjectionConfig
+from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
+from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, Scene, free_first
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 
@@ -68,18 +69,6 @@ class CEMConfig:
     """the end via-point lies at a fraction U(min_progress, 1) of the reference (varied speeds)"""
     perturbation_std: float = 0.1
     """scale of the smooth (random-walk over control points) Gaussian perturbation of samples, m"""
-    desired_speed: float = 1.0
-    """speed that sets the reference length, m/s"""
-    w_smoothness: float = 0.1
-    """weight of ||xddot|| + ||yddot|| in J"""
-    w_track: float = 0.3
-    """weight of the mean distance to the reference line in J"""
-    w_goal: float = 2.0
-    """weight of the end point's distance to the reference end in J"""
-    w_collision: float = 5.0
-    """weight of the collision hinge ||max(0, 1 - dist^2/a^2)|| in J"""
-    safety_tolerance: float = 0.1
-    """a candidate is collision-free when its clearance to every obstacle is >= -safety_tolerance, m"""
     warm_start: bool = True
     """seed part of the samples with the previous cycle's plan"""
     warm_fraction: float = 0.5
@@ -88,8 +77,14 @@ class CEMConfig:
     """time between cycles, s: the previous plan is shifted by it"""
     seed: int = 0
     """seed of the planner's torch.Generator (reset() reseeds it)"""
+    cost: CostConfig = field(default_factory=CostConfig)
+    """the cost function J's weights and reference line"""
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     """the projection's configuration"""
+    safety: SafetyModel = field(default_factory=SafetyModel)
+    """how far to keep from people and points (projection circles, collision hinge, collision-free test)"""
+    robot: RobotSpec = field(default_factory=RobotSpec)
+    """the robot (radius, speed and acceleration bounds)"""
 
     def __post_init__(self):
         for name in ("num_samples", "num_elites", "iterations", "oversample"):
@@ -100,12 +95,11 @@ class CEMConfig:
             raise ConfigError(f"CEMConfig.num_samples must be >= 2 (a Gaussian is fitted), got {self.num_samples}")
         if self.num_elites > self.num_samples:
             raise ConfigError(f"CEMConfig.num_elites ({self.num_elites}) must be <= num_samples ({self.num_samples})")
-        for name in ("temperature", "desired_speed", "control_dt"):
+        for name in ("temperature", "control_dt"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"CEMConfig.{name} must be a positive finite number, got {v!r}")
-        for name in ("min_std", "via_std", "end_std", "perturbation_std", "w_smoothness", "w_track", "w_goal",
-                     "w_collision", "safety_tolerance"):
+        for name in ("min_std", "via_std", "end_std", "perturbation_std"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ConfigError(f"CEMConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -115,8 +109,10 @@ class CEMConfig:
                 raise ConfigError(f"CEMConfig.{name} must be in [0, 1], got {v!r}")
         if not isinstance(self.seed, int):
             raise ConfigError(f"CEMConfig.seed must be an integer, got {self.seed!r}")
-        if not isinstance(self.projection, ProjectionConfig):
-            raise ConfigError(f"CEMConfig.projection must be a ProjectionConfig, got {type(self.projection).__name__}")
+        for name, cls in (("cost", CostConfig), ("projection", ProjectionConfig), ("safety", SafetyModel),
+                          ("robot", RobotSpec)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"CEMConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "CEMConfig":
@@ -141,7 +137,7 @@ class _Outcome:
     free: torch.Tensor  # (E,) bool collision-free
     clearance: torch.Tensor  # (E,) m
     pool: list  # per iteration (coeffs (E, 2, n+1), J (E,), residuals (E,))
-    cost_obstacles: tuple  # (xy (1, O, N, 2), mask (1, O), radii (O,)) every obstacle, for the costs
+    scene: Scene  # every obstacle and the reference line, for the costs
     timings: dict
 
 
@@ -156,9 +152,8 @@ class CEMPlanner:
         if not isinstance(self.config, CEMConfig):
             raise ConfigError(f"config must be a CEMConfig or a preset name, got {type(config).__name__}")
         self.basis = basis
-        self.projection = Projection(self.config.projection, basis)
-        self._Pddot = basis.torch_matrices(torch.float32)[2]  # (N, n+1)
-        self._times = torch.as_tensor(basis.times, dtype=torch.float32)
+        self.projection = Projection(self.config.projection, basis, self.config.robot)
+        self.cost = CostFunction(self.config.cost, self.config.safety, self.config.robot, basis)
         self._via = torch.as_tensor(self._via_matrix(), dtype=torch.float32)  # (n+1, 5)
         n = basis.num_coeffs
         self._walk = torch.tril(torch.ones(n, n))  # (n+1, n+1) cumulative sum over control points
@@ -209,7 +204,7 @@ class CEMPlanner:
         coeffs = torch.cat([c for c, _, _ in out.pool])  # (iterations * E, 2, n+1)
         J = torch.cat([j for _, j, _ in out.pool])
         residuals = torch.cat([r for _, _, r in out.pool])
-        free = self.collision_free(coeffs, out.cost_obstacles)[0]
+        free = self.cost.collision_free(coeffs, out.scene)[0]
         idx = torch.nonzero(free).flatten()
         idx = idx[torch.argsort(J[idx], stable=True)]
         positions = self.basis.positions_torch(coeffs[idx])  # (F, N, 2)
@@ -228,28 +223,25 @@ class CEMPlanner:
         t_start = time.perf_counter()
         timings = {"obstacles": 0.0, "sampling": 0.0, "projection": 0.0, "scoring": 0.0}
         obs = observation.sanitized()
-        proj_obs = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic, pcfg.point_radius, pcfg.ped_radius)
-        cost_obs = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
-        cost_obstacles = (cost_obs.predict(self._times)[None], cost_obs.mask[None], cost_obs.radii)
-        init = torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
-        ref_end = self.reference_end(obs)  # (2,)
-        reference = torch.stack([torch.zeros(2), ref_end])  # (2, 2) the reference line
+        proj_obs = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic)
+        proj_radii = cfg.safety.distance(proj_obs, "projection", cfg.robot)  # (O,)
+        scene = self.cost.scene(obs)  # every obstacle: the costs
+        filter_scene = self.cost.scene(obs, proj_obs)  # the projection's obstacles: PRIEST's filter before it
+        init = initial_state(obs)
         t = time.perf_counter()
         timings["obstacles"] += (t - t_start) * 1e3
 
-        filter_obstacles = (proj_obs.predict(self._times)[None], proj_obs.mask[None], proj_obs.radii)
-        samples = self._initial_samples(init[0], reference, warm, filter_obstacles)  # (B, 2, n+1)
+        samples = self._initial_samples(init[0], scene.reference, warm, filter_scene)  # (B, 2, n+1)
         flat = samples.flatten(1).double()
         mean, cov = flat.mean(dim=0), torch.cov(flat.T)
         timings["sampling"] += (time.perf_counter() - t) * 1e3
         pool = []
         for it in range(cfg.iterations):
             t = time.perf_counter()
-            projected, residual, _ = self.projection.project(samples, init, proj_obs.states, proj_obs.mask,
-                                                             proj_obs.radii)
+            projected, residual, _ = self.projection.project(samples, init, proj_obs.states, proj_obs.mask, proj_radii)
             t2 = time.perf_counter()
             timings["projection"] += (t2 - t) * 1e3
-            J_all = self.score(projected, residual, reference, cost_obstacles)  # (B,)
+            J_all = self.cost.score(projected, residual, scene)  # (B,)
             elite = torch.argsort(J_all, stable=True)[: cfg.num_elites]
             elites, res, J = projected[elite], residual[elite], J_all[elite]
             pool.append((elites, J, res))
@@ -259,26 +251,16 @@ class CEMPlanner:
                 break
             mean, cov = self._refit(elites, J, mean, cov)
             fresh = self._best_unprojected(self._draw(mean, cov, cfg.oversample * (cfg.num_samples - cfg.num_elites)),
-                                           cfg.num_samples - cfg.num_elites, reference, filter_obstacles)
+                                           cfg.num_samples - cfg.num_elites, filter_scene)
             samples = torch.cat([elites, fresh])
             timings["sampling"] += (time.perf_counter() - t3) * 1e3
 
         t = time.perf_counter()
-        free, clearance = self.collision_free(elites, cost_obstacles)
-        order = torch.argsort(J, stable=True)
-        order = order[torch.argsort((~free[order]).to(torch.int8), stable=True)]  # collision-free first, then by J
+        free, clearance = self.cost.collision_free(elites, scene)
+        order = free_first(J, free)
         timings["scoring"] += (time.perf_counter() - t) * 1e3
         timings["total"] = (time.perf_counter() - t_start) * 1e3
-        return _Outcome(elites[order], J[order], res[order], free[order], clearance[order], pool, cost_obstacles,
-                        timings)
-
-    def reference_end(self, obs: Observation) -> torch.Tensor:
-        """End of the reference line: along `heading`, desired_speed * horizon long, capped at the goal distance."""
-        heading = np.asarray(obs.heading, np.float64)
-        norm = np.linalg.norm(heading)
-        heading = heading / norm if norm > 1e-9 else np.array([1.0, 0.0])
-        length = min(self.config.desired_speed * self.basis.horizon, float(np.linalg.norm(obs.goal)))
-        return torch.as_tensor(heading * length, dtype=torch.float32)
+        return _Outcome(elites[order], J[order], res[order], free[order], clearance[order], pool, scene, timings)
 
     def _via_matrix(self) -> np.ndarray:
         """(n+1, 5): coefficients of the least-||acc||^2 trajectory through [p0, v0, a0, p(T/2), p(T)]."""
@@ -294,14 +276,14 @@ class CEMPlanner:
         z = torch.randn(k, 2, self.basis.num_coeffs, generator=self.generator)
         return self.config.perturbation_std * z @ self._walk.T
 
-    def _best_unprojected(self, samples: torch.Tensor, k: int, reference, obstacles) -> torch.Tensor:
+    def _best_unprojected(self, samples: torch.Tensor, k: int, scene: Scene) -> torch.Tensor:
         """The k of `samples` (K, 2, n+1) with the lowest J before projection (residual taken as 0) against the
         projection's obstacles: PRIEST's filter by collision cost, with the progress terms added because our end
         point is free (by collision alone, samples that stop short would win)."""
-        J = self.score(samples, torch.zeros(len(samples)), reference, obstacles)
+        J = self.cost.score(samples, torch.zeros(len(samples)), scene)
         return samples[torch.argsort(J, stable=True)[:k]]
 
-    def _initial_samples(self, init, reference, warm: np.ndarray | None, obstacles) -> torch.Tensor:
+    def _initial_samples(self, init, reference, warm: np.ndarray | None, scene: Scene) -> torch.Tensor:
         """First iteration's samples (B, 2, n+1): the best of oversample x as many via-point samples,
         and samples around the warm start if given."""
         ref_end = reference[-1]
@@ -314,32 +296,13 @@ class CEMPlanner:
         end = progress * ref_end + cfg.end_std * torch.randn(k, 1, generator=g) * normal
         rhs = torch.stack([init[0].expand(k, 2), init[1].expand(k, 2), init[2].expand(k, 2), mid, end], dim=1)
         samples = (self._via @ rhs).transpose(1, 2) + self._perturb(k)  # (k, 2, n+1)
-        samples = self._best_unprojected(samples, B - num_warm, reference, obstacles)
+        samples = self._best_unprojected(samples, B - num_warm, scene)
         if num_warm:
             warm_t = torch.as_tensor(warm, dtype=torch.float32)[None]
             around = warm_t + self._perturb(num_warm)
             around[0] = warm_t[0]  # the shifted plan itself
             samples = torch.cat([around, samples])
         return samples
-
-    def score(self, coeffs, residual, reference, cost_obstacles) -> torch.Tensor:
-        """J (E,) of projected candidates coeffs (E, 2, n+1)."""
-        cfg = self.config
-        positions = self.basis.positions_torch(coeffs)  # (E, N, 2)
-        acc = torch.einsum("kn,edn->ekd", self._Pddot, coeffs)  # (E, N, 2)
-        xy, mask, radii = cost_obstacles
-        return (residual
-                + cfg.w_smoothness * costs.smoothness_cost(acc)
-                + cfg.w_track * costs.path_deviation(positions, reference)
-                + cfg.w_goal * costs.goal_cost(positions, reference[-1])
-                + cfg.w_collision * costs.collision_cost(positions, xy, mask, radii, cfg.projection.robot_radius))
-
-    def collision_free(self, coeffs, cost_obstacles) -> tuple[torch.Tensor, torch.Tensor]:
-        """(free (E,) bool, clearance (E,) m) against every obstacle over the whole horizon."""
-        xy, mask, radii = cost_obstacles
-        clearance = costs.min_clearance(self.basis.positions_torch(coeffs), xy, mask, radii,
-                                        self.config.projection.robot_radius)
-        return clearance >= -self.config.safety_tolerance, clearance
 
     def _refit(self, elites, J, mean, cov) -> tuple[torch.Tensor, torch.Tensor]:
         """Weighted Gaussian over the elites' coefficients, smoothed with the previous one (float64)."""

@@ -1,18 +1,23 @@
 """The Crowd-FM planners (paper section III): flow samples -> guidance -> PRIEST projection -> selection.
 
-One cycle of `crowdfm`:
-1. encode the observation once (context tokens C);
-2. draw K trajectories by Euler integration of the flow, each step guided by -lambda grad L_collision;
-3. refine all K with the PRIEST projection (initial position/velocity/acceleration pinned, collision, speed and
-   acceleration constraints), which also gives each candidate's residual ("optimizer cost");
-4. select: the learned scorer (when its weights ship), else the cost function J of the `cem` expert
-   (collision-free candidates first). No collision-free candidate -> `safe=False` (the controller brakes).
+One cycle of `crowdfm` (`CrowdFMPlanner.plan`), file by file:
+1. `crowdfm.models.flow`: encode the observation once (context tokens C);
+2. `crowdfm.models.flow.sample` with `crowdfm.planning.guidance.CollisionGuidance`: K trajectories by Euler
+   integration of the flow, each step guided by -lambda grad L_collision against the obstacle set
+   (`crowdfm.planning.obstacles`) at the safety model's guidance distances;
+3. `crowdfm.planning.projection`: refine all K with the PRIEST projection (initial position/velocity/acceleration
+   pinned, collision, speed and acceleration constraints), which also gives each candidate's residual;
+4. `crowdfm.planning.selection`: rank by the learned scorer (`selector="scorer"`, `crowdfm.models.scorer`) or by
+   the cost function J (`selector="cost"`), collision-free candidates first (`free_first`). No collision-free
+   candidate -> `safe=False` (the controller brakes).
 
 Registered names (the paper's ablations):
     cfm           flow + guidance, selection by the cost function, no projection ("vanilla CFM")
     cfm-noguide   the same with lambda = 0
-    crowdfm       flow + guidance + projection + selection (scorer if shipped, else cost)
+    crowdfm       flow + guidance + projection + selection by the shipped scorer
     crowdfm-cost  flow + guidance + projection + cost-function selection
+A name only sets defaults (projection, guidance, selector): a `config` passed to it is used as it is, and
+fields given as keywords override either (`make_planner("crowdfm", selector="cost")` selects by the cost).
 """
 
 from __future__ import annotations
@@ -26,14 +31,22 @@ import torch
 
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.models.checkpoint import load_model
-from crowdfm.models.flow import CollisionGuidance, GuidanceConfig, sample
+from crowdfm.models.flow import FlowModel, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, register_planner
-from crowdfm.planning.cem import CEMConfig, CEMPlanner
+from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
 from crowdfm.planning.obstacles import build_obstacles
+from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
+from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, free_first
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS
+
+MAX_STEPS = 100
+"""the most Euler steps a planning cycle may take (each is one U-Net pass, ~5 ms on one core)"""
+MAX_SAMPLES = 4096
+"""the most trajectories a planning cycle may draw"""
 
 SHIPPED_FLOW = WEIGHTS_DIR / "flow"
 SHIPPED_SCORER = WEIGHTS_DIR / "scorer"
@@ -52,21 +65,39 @@ class CrowdFMConfig:
     project: bool = True
     """refine the samples with the PRIEST projection"""
     selector: str = "cost"
-    """"cost" (the cem expert's J, collision-free first) or "scorer" (the learned scorer)"""
+    """"cost" (the cost function J, collision-free first) or "scorer" (the learned scorer, collision-free first)"""
     scorer_checkpoint: str | None = None
     """scorer checkpoint folder; None: the shipped scorer"""
-    cost: CEMConfig = field(default_factory=CEMConfig)
-    """cost weights and the projection's configuration (shared with the `cem` expert)"""
+    cost: CostConfig = field(default_factory=CostConfig)
+    """the cost function's weights and reference line (selection with selector="cost")"""
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    """the PRIEST projection (with project=True)"""
+    safety: SafetyModel = field(default_factory=SafetyModel)
+    """how far to keep from people and points: guidance, projection, collision hinge, collision-free test"""
+    robot: RobotSpec = field(default_factory=RobotSpec)
+    """the robot (radius, speed and acceleration bounds)"""
     seed: int = 0
     """seed of the sampler's torch.Generator (reset() reseeds it)"""
 
     def __post_init__(self):
-        for name in ("num_samples", "steps"):
+        for name, high in (("num_samples", MAX_SAMPLES), ("steps", MAX_STEPS)):
             v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ConfigError(f"CrowdFMConfig.{name} must be an integer >= 1, got {v!r}")
+            if isinstance(v, bool) or not (isinstance(v, int) and 1 <= v <= high):
+                raise ConfigError(f"CrowdFMConfig.{name} must be an integer in [1, {high}], got {v!r}")
         if self.selector not in ("cost", "scorer"):
             raise ConfigError(f"CrowdFMConfig.selector must be 'cost' or 'scorer', got {self.selector!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ConfigError(f"CrowdFMConfig.seed must be an integer, got {self.seed!r}")
+        for name, cls in (("guidance", GuidanceConfig), ("cost", CostConfig), ("projection", ProjectionConfig),
+                          ("safety", SafetyModel), ("robot", RobotSpec)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"CrowdFMConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
+        if not isinstance(self.project, bool):
+            raise ConfigError(f"CrowdFMConfig.project must be True or False, got {self.project!r}")
+
+    def cost_function(self) -> CostFunction:
+        """The cost function this configuration selects with (weights, safety model, robot)."""
+        return CostFunction(self.cost, self.safety, self.robot)
 
 
 def _ms(t0: float) -> float:
@@ -76,18 +107,21 @@ def _ms(t0: float) -> float:
 class CrowdFMPlanner:
     """`make_planner("crowdfm")`; `plan(obs) -> Plan` with `timings` encode / flow / projection / selection."""
 
-    def __init__(self, config: CrowdFMConfig | None = None, name: str = "crowdfm"):
+    def __init__(self, config: CrowdFMConfig | None = None, name: str = "crowdfm", model: FlowModel | None = None):
+        """`model`: an already loaded flow model to use instead of loading `config.checkpoint`."""
         self.config = config or CrowdFMConfig()
         self.name = name
-        directory = Path(self.config.checkpoint) if self.config.checkpoint else SHIPPED_FLOW
-        if not (directory / "model.safetensors").exists():
-            raise CheckpointError(
-                f"no flow weights in {directory}: train them with `crowdfm train-flow` and pass "
-                f"--planner-config checkpoint=DIR" if self.config.checkpoint else
-                f"the package ships no flow weights yet ({directory}); train with `crowdfm train-flow`")
-        self.model = load_model(directory).eval()
-        self.selector = CEMPlanner(self.config.cost)  # its J and collision test are "the cost function"
-        self.projection = self.selector.projection
+        if model is None:
+            directory = Path(self.config.checkpoint) if self.config.checkpoint else SHIPPED_FLOW
+            if not (directory / "model.safetensors").exists():
+                raise CheckpointError(
+                    f"no flow weights in {directory}: train them with `crowdfm train-flow` and pass "
+                    f"--planner-config checkpoint=DIR" if self.config.checkpoint else
+                    f"the package ships no flow weights yet ({directory}); train with `crowdfm train-flow`")
+            model = load_model(directory)
+        self.model = model.eval()
+        self.cost = self.config.cost_function()
+        self.projection = Projection(self.config.projection, robot=self.config.robot)
         self.scorer = None
         if self.config.selector == "scorer":
             from crowdfm.models.scorer_checkpoint import load_scorer  # imported here: only this block needs it
@@ -106,43 +140,51 @@ class CrowdFMPlanner:
         self.generator.manual_seed(self.config.seed)
 
     @torch.inference_mode()  # no autograd bookkeeping at all: ~7% off the U-Net's forward on a CPU
-    def plan(self, observation: Observation) -> Plan:
-        cfg = self.config
-        t_total = t0 = time.perf_counter()
-        obs = observation.sanitized()  # NaN points/tracks masked; a NaN robot state raises
+    def candidates(self, obs: Observation, generator: torch.Generator | None = None,
+                   timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Steps 1-3 of a cycle on a sanitized observation: K candidates (K, 2, n+1) (ego frame, metres), their
+        projection residuals (K,) (zeros without projection) and the model inputs. `generator` defaults to the
+        planner's own; `timings` (ms per stage) is filled in when given."""
+        cfg, timings = self.config, {} if timings is None else timings
+        t0 = time.perf_counter()
         inputs = observation_batch([obs])
         context = self.model.encode(inputs)
-        timings = {"encode": _ms(t0)}
+        timings["encode"] = _ms(t0)
 
         t0 = time.perf_counter()
-        guidance = CollisionGuidance(cfg.guidance, inputs) if cfg.guidance.scale > 0 else None
-        xi = sample(self.model, context, cfg.num_samples, steps=cfg.steps, generator=self.generator,
+        guidance = None
+        if cfg.guidance.scale > 0:
+            near = build_obstacles(obs, cfg.guidance.max_points, None)  # the nearest points and every pedestrian
+            guidance = CollisionGuidance(cfg.guidance, near, cfg.safety.distance(near, "guidance", cfg.robot))
+        xi = sample(self.model, context, cfg.num_samples, steps=cfg.steps, generator=generator or self.generator,
                     guidance=guidance)[0]  # (K, 2, n+1) ego frame, metres
         timings["flow"] = _ms(t0)
 
         t0 = time.perf_counter()
-        pcfg = cfg.cost.projection
         if cfg.project:
-            proj_obs = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic, pcfg.point_radius, pcfg.ped_radius)
-            init = torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
-            xi, residual, _ = self.projection.project(xi, init, proj_obs.states, proj_obs.mask, proj_obs.radii)
+            near = build_obstacles(obs, cfg.projection.num_static, cfg.projection.num_dynamic)
+            xi, residual, _ = self.projection.project(xi, initial_state(obs), near.states, near.mask,
+                                                      cfg.safety.distance(near, "projection", cfg.robot))
         else:
             residual = torch.zeros(len(xi))
         timings["projection"] = _ms(t0)
+        return xi, residual, inputs
+
+    @torch.inference_mode()
+    def plan(self, observation: Observation) -> Plan:
+        t_total = time.perf_counter()
+        obs = observation.sanitized()  # NaN points/tracks masked; a NaN robot state raises
+        timings: dict[str, float] = {}
+        xi, residual, inputs = self.candidates(obs, timings=timings)
 
         t0 = time.perf_counter()
-        cost_obs = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
-        times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
-        cost_obstacles = (cost_obs.predict(times)[None], cost_obs.mask[None], cost_obs.radii)
-        free, clearance = self.selector.collision_free(xi, cost_obstacles)
+        scene = self.cost.scene(obs)  # every point and pedestrian
+        free, clearance = self.cost.collision_free(xi, scene)
         if self.scorer is not None:
             rank = -self.scorer(inputs, xi[None], None)[0]  # (K,) minus the logits
         else:
-            reference = torch.stack([torch.zeros(2), self.selector.reference_end(obs)])  # (2, 2) the reference line
-            rank = self.selector.score(xi, residual, reference, cost_obstacles)  # (K,) J
-        order = torch.argsort(rank, stable=True)
-        order = order[torch.argsort((~free[order]).to(torch.int8), stable=True)]  # collision-free first
-        best = int(order[0])
+            rank = self.cost.score(xi, residual, scene)  # (K,) J
+        best = int(free_first(rank, free)[0])
         timings["selection"] = _ms(t0)
         timings["total"] = _ms(t_total)
         coeffs = xi.numpy()
@@ -159,19 +201,18 @@ class CrowdFMPlanner:
         )
 
 
-def _variant(name: str, **changes):
+def _variant(name: str, **defaults):
+    """Register `name`: a CrowdFMPlanner whose config is `config` when one is given (used as it is), else the
+    default config with the name's `defaults`; keyword fields override either."""
+
     def factory(config: CrowdFMConfig | None = None, **overrides) -> CrowdFMPlanner:
-        base = config or CrowdFMConfig()
-        if name == "crowdfm" and "selector" not in overrides and (SHIPPED_SCORER / "model.safetensors").exists():
-            changes_here = {**changes, "selector": "scorer"}
-        else:
-            changes_here = changes
-        return CrowdFMPlanner(replace(base, **{**changes_here, **overrides}), name=name)
+        base = config if config is not None else replace(CrowdFMConfig(), **defaults)
+        return CrowdFMPlanner(replace(base, **overrides), name=name)
 
     register_planner(name)(factory)
 
 
 _variant("cfm", project=False, selector="cost")
 _variant("cfm-noguide", project=False, selector="cost", guidance=GuidanceConfig(scale=0.0))
-_variant("crowdfm")
+_variant("crowdfm", selector="scorer")
 _variant("crowdfm-cost", selector="cost")

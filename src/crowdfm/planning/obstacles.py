@@ -1,7 +1,8 @@
-"""The obstacle tensors every planner builds from an Observation (CEM, the flow guidance, the crowdfm planner).
+"""The one obstacle type of planning: what the flow guidance, the projection and the costs see of an Observation.
 
-One padded set per observation: the `num_static` nearest LiDAR points (velocity 0, body radius `point_radius`)
-followed by the tracked pedestrians (body radius `ped_radius`), each slot with a mask. Non-finite points and
+One padded set per observation: the `num_static` nearest LiDAR points (velocity 0) followed by the tracked
+pedestrians, each slot with a mask. How far to keep from each slot is the safety model's business
+(`crowdfm.planning.selection.SafetyModel`), not the set's. Non-finite points and
 tracks are masked out (``Observation.sanitized``); a non-finite robot state raises CrowdFMError.
 Positions over the horizon come from constant-velocity prediction: `predict(states, times)`.
 """
@@ -25,8 +26,6 @@ class ObstacleSet:
     """(..., O, 4) x, y, vx, vy at t = 0, ego frame; points have v = 0; masked rows are zero"""
     mask: torch.Tensor
     """(..., O) bool, True for a real obstacle"""
-    radii: torch.Tensor
-    """(..., O) body radius of each slot in m (the robot radius is not included)"""
     num_static: int
     """slots [0, num_static) are LiDAR points, the rest pedestrians"""
 
@@ -57,8 +56,6 @@ def build_obstacles(
     observation: Observation | list[Observation],
     num_static: int | None = None,
     num_dynamic: int | None = None,
-    point_radius: float = 0.1,
-    ped_radius: float = 0.35,
     dtype: torch.dtype = torch.float32,
     device: str | torch.device = "cpu",
 ) -> ObstacleSet:
@@ -66,11 +63,10 @@ def build_obstacles(
 
     num_static: how many nearest points to keep (None: all of the observation's point slots).
     num_dynamic: how many nearest pedestrian tracks to keep (None: all of the observation's track slots).
-    point_radius, ped_radius: body radii given to points and pedestrians (m).
     """
     if isinstance(observation, Observation):
-        one = build_obstacles([observation], num_static, num_dynamic, point_radius, ped_radius, dtype, device)
-        return ObstacleSet(one.states[0], one.mask[0], one.radii[0], one.num_static)
+        one = build_obstacles([observation], num_static, num_dynamic, dtype, device)
+        return ObstacleSet(one.states[0], one.mask[0], one.num_static)
     if len(observation) == 0:
         raise CrowdFMError("build_obstacles needs at least one observation, got an empty list")
     for name, value in (("num_static", num_static), ("num_dynamic", num_dynamic)):
@@ -87,11 +83,8 @@ def build_obstacles(
     if len(shapes) != 1:
         raise CrowdFMError(f"observations give different numbers of obstacle slots: {sorted(shapes)}; "
                            "pass num_static and num_dynamic")
-    num_peds = len(peds)
-    radii = np.concatenate([np.full(len(states[0]) - num_peds, point_radius), np.full(num_peds, ped_radius)])
     return ObstacleSet(
         states=torch.as_tensor(np.stack(states), dtype=dtype, device=device),
         mask=torch.as_tensor(np.stack(masks), device=device),
-        radii=torch.as_tensor(np.broadcast_to(radii, (len(states), len(radii))).copy(), dtype=dtype, device=device),
-        num_static=len(states[0]) - num_peds,
+        num_static=len(states[0]) - len(peds),
     )

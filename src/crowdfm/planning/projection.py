@@ -38,6 +38,8 @@ import numpy as np
 import torch
 
 from crowdfm.errors import ConfigError, CrowdFMError
+from crowdfm.observation import Observation
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 
@@ -49,16 +51,6 @@ class ProjectionConfig:
     """alternating-minimisation iterations (c-update, alpha/d update, multiplier update)"""
     rho: float = 1.0
     """augmented-Lagrangian weight of the obstacle, velocity and acceleration constraints"""
-    v_max: float = 1.0
-    """speed bound, m/s (the norm of the planar velocity)"""
-    a_max: float = 1.0
-    """acceleration bound, m/s^2 (the norm of the planar acceleration)"""
-    robot_radius: float = 0.3
-    """robot body radius, m: added to every obstacle's radius (a = b = robot_radius + body radius)"""
-    point_radius: float = 0.1
-    """radius given to a LiDAR point, m (a = 0.4 m: the 0.3 m wall-collision distance plus a 0.1 m margin)"""
-    ped_radius: float = 0.35
-    """radius given to a pedestrian, m (a = 0.65 m: PEDSIM's 0.35 m body; collision is counted below 0.5 m)"""
     num_static: int = 20
     """number of nearest LiDAR points the projection keeps as obstacles"""
     num_dynamic: int = 10
@@ -69,14 +61,8 @@ class ProjectionConfig:
     def __post_init__(self):
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
             raise ConfigError(f"ProjectionConfig.iterations must be an integer >= 1, got {self.iterations!r}")
-        for name in ("rho", "v_max", "a_max", "robot_radius"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ConfigError(f"ProjectionConfig.{name} must be a positive finite number, got {v!r}")
-        for name in ("point_radius", "ped_radius"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
-                raise ConfigError(f"ProjectionConfig.{name} must be a finite number >= 0, got {v!r}")
+        if isinstance(self.rho, bool) or not (isinstance(self.rho, (int, float)) and np.isfinite(self.rho) and self.rho > 0):
+            raise ConfigError(f"ProjectionConfig.rho must be a positive finite number, got {self.rho!r}")
         for name in ("num_static", "num_dynamic"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
@@ -88,12 +74,21 @@ class ProjectionConfig:
         return self.num_static + self.num_dynamic
 
 
-class Projection:
-    """`Projection(config, basis).project(coeffs, init, obstacles, mask, radii)`: see the module docstring."""
+def initial_state(obs: Observation) -> torch.Tensor:
+    """The pinned initial state of every candidate of `obs`: (1, 3, 2) float32 position (the origin), velocity and
+    acceleration, ego frame (the projection's `init`)."""
+    return torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
 
-    def __init__(self, config: ProjectionConfig = ProjectionConfig(), basis: BernsteinBasis = DEFAULT_BASIS):
+
+class Projection:
+    """`Projection(config, basis, robot).project(coeffs, init, obstacles, mask, radii)`: see the module docstring.
+    The speed and acceleration bounds are the robot's (`RobotSpec.v_max`, `a_max`)."""
+
+    def __init__(self, config: ProjectionConfig = ProjectionConfig(), basis: BernsteinBasis = DEFAULT_BASIS,
+                 robot: RobotSpec = RobotSpec()):
         self.config = config
         self.basis = basis
+        self.robot = robot
         P, Pdot, Pddot = basis.P, basis.Pdot, basis.Pddot
         rows = [P[0], Pdot[0], Pddot[0]] + ([] if config.free_end else [P[-1]])
         A_eq = np.stack(rows)  # (E, n+1)
@@ -122,8 +117,8 @@ class Projection:
             as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
             b = self.basis
             MT = as_t(np.concatenate([b.P, b.Pdot, b.Pddot]).T.copy())  # (n, 3N): positions, velocities, accs
-            N, cfg = b.num_samples, self.config
-            bound = as_t(np.r_[np.full(N, cfg.v_max), np.full(N, cfg.a_max)])  # (2N,) speed, then acc bounds
+            N = b.num_samples
+            bound = as_t(np.r_[np.full(N, self.robot.v_max), np.full(N, self.robot.a_max)])  # (2N,) speed, then acc bounds
             self._cache[key] = tuple(as_t(x) for x in self._linear) + (MT, as_t(b.times), bound)
         return self._cache[key]
 
@@ -145,7 +140,8 @@ class Projection:
         obstacles (B or 1, O, 4): x, y, vx, vy at t = 0, predicted at constant velocity (points: v = 0);
             (O, 4) is taken as (1, O, 4). O <= config.max_obstacles.
         mask (B or 1, O) or (O,) bool: True for a real obstacle. Masked slots may hold anything, NaN included.
-        radii (B or 1, O) or (O,): body radius of each slot (the robot radius is added).
+        radii (B or 1, O) or (O,): circle radius a of each slot, the centre distance to keep (robot radius
+            included: `SafetyModel.distance(obstacles, "projection", robot)`).
         end (B or 1, 2): the final position, required when config.free_end is False.
         track_history: also return info["history"] (iterations, B), the residual after each iteration.
         Returns coeffs (B, 2, n+1), residual (B,), info with "obstacle", "velocity", "acceleration" (B,) the three
@@ -185,7 +181,7 @@ class Projection:
         o_xy = states[:2] + states[2:] * times  # (2, O, B|1, N) predicted at constant velocity
         # Circle radius per slot, 0 for masked slots: a zero radius never pushes, so r_o = 0 there. A masked
         # slot's squared distance is offset by 1 so that it is never 0 (its push stays 1 - 0 * 1 -> 0).
-        a = ((cfg.robot_radius + radii) * mask).T[..., None]  # (O, B|1, 1)
+        a = (radii * mask).T[..., None]  # (O, B|1, 1)
         masked = None if bool(mask.all()) else (~mask).to(dtype).T[..., None]  # (O, B|1, 1): None if all active
         shared = obstacles.shape[0] == 1  # one obstacle set: sum_j o_j s_j is one matmul (see residuals)
         if shared:

@@ -59,16 +59,16 @@ from crowdfm.data.human import HumanConfig, human_samples, scene_name
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, check_config, load_model
 from crowdfm.models.checkpoint import load_training_state, save_training_state
-from crowdfm.models.flow import CollisionGuidance, FlowModel, GuidanceConfig, sample
-from crowdfm.models.inputs import inputs_from_dict, observation_batch
+from crowdfm.models.flow import FlowModel
+from crowdfm.models.inputs import inputs_from_dict
 from crowdfm.models.scorer import Scorer, ScorerConfig, path_distance, scorer_loss
 from crowdfm.models.scorer_checkpoint import save_scorer
 from crowdfm.observation import MIRROR_SIGNS, Observation
 from crowdfm.paths import WEIGHTS_DIR
-from crowdfm.planning.cem import CEMConfig, CEMPlanner
-from crowdfm.planning.obstacles import build_obstacles
-from crowdfm.planning.projection import Projection, ProjectionConfig
-from crowdfm.trajectory import DEFAULT_BASIS
+from crowdfm.planning.crowdfm_planner import CrowdFMConfig, CrowdFMPlanner
+from crowdfm.planning.guidance import GuidanceConfig
+from crowdfm.planning.projection import ProjectionConfig
+from crowdfm.planning.selection import CostFunction
 
 CHUNK = 128
 """samples per cache file"""
@@ -220,21 +220,11 @@ def _cache_key(path: Path, fingerprint: str, config: CandidateConfig) -> str:
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 
-@torch.no_grad()
-def _candidates_of(flow: FlowModel, obs: Observation, config: CandidateConfig,
-                   generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """One sample's refined candidates (K, 2, n+1) and residuals (K,), made as the `crowdfm` planner makes
-    them, in the world of `obs` (the caller scales it)."""
-    obs = obs.sanitized()
-    inputs = observation_batch([obs])
-    guidance = CollisionGuidance(config.guidance, inputs) if config.guidance.scale > 0 else None
-    xi = sample(flow, flow.encode(inputs), config.num_candidates, steps=config.flow_steps, generator=generator,
-                guidance=guidance)[0]  # (K, 2, n+1)
-    pcfg = config.projection
-    obstacles = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic, pcfg.point_radius, pcfg.ped_radius)
-    init = torch.as_tensor(np.stack([np.zeros(2), obs.velocity, obs.acceleration]), dtype=torch.float32)[None]
-    xi, residual, _ = Projection(pcfg).project(xi, init, obstacles.states, obstacles.mask, obstacles.radii)
-    return xi.numpy(), residual.numpy()
+def candidate_planner(flow: FlowModel, config: CandidateConfig) -> CrowdFMPlanner:
+    """The `crowdfm` pipeline (flow, guidance, projection) that makes the candidates of `config`."""
+    planner_config = CrowdFMConfig(num_samples=config.num_candidates, steps=config.flow_steps,
+                                   guidance=config.guidance, projection=config.projection, selector="cost")
+    return CrowdFMPlanner(planner_config, model=flow)
 
 
 def _sample_generator(config: CandidateConfig, stem: str, index: int) -> torch.Generator:
@@ -246,7 +236,8 @@ def _chunk(flow: FlowModel, samples: list, first: int, stem: str, config: Candid
     """CandidateSet (scaled worlds) of consecutive human samples whose first has index `first` in its file."""
     scales = [config.scale(np.linalg.norm(s.observation.velocity)) for s in samples]
     observations = [s.observation.scaled(k) for s, k in zip(samples, scales)]
-    made = [_candidates_of(flow, obs, config, _sample_generator(config, stem, first + i))
+    planner = candidate_planner(flow, config)
+    made = [[t.numpy() for t in planner.candidates(obs.sanitized(), _sample_generator(config, stem, first + i))[:2]]
             for i, obs in enumerate(observations)]
     return CandidateSet(
         observation={k: np.stack([getattr(o, k) for o in observations]) for k in OBS_KEYS},
@@ -315,21 +306,15 @@ def load_candidates(human: tuple[str, ...], flow: FlowModel, fingerprint: str, c
     return CandidateSet.concat(sets)
 
 
-def cost_and_free(cands: CandidateSet, cem: CEMPlanner) -> tuple[np.ndarray, np.ndarray]:
-    """The cost function J (S, K) of every candidate and whether it is collision-free (S, K), as in
-    `crowdfm.planning.crowdfm_planner`: every point and pedestrian of the observation, reference line to the
-    subgoal direction."""
-    pcfg = cem.config.projection
-    times = torch.as_tensor(DEFAULT_BASIS.times, dtype=torch.float32)
+def cost_and_free(cands: CandidateSet, cost: CostFunction) -> tuple[np.ndarray, np.ndarray]:
+    """The cost function J (S, K) of every candidate and whether it is collision-free (S, K), exactly as a
+    planner selecting with `cost` sees them (every point and pedestrian of the observation)."""
     J, free = np.zeros(cands.residual.shape), np.zeros(cands.residual.shape, bool)
     for i in range(len(cands)):
-        obs = cands.observation_at(i).sanitized()
-        obstacles = build_obstacles(obs, None, None, pcfg.point_radius, pcfg.ped_radius)
-        cost_obstacles = (obstacles.predict(times)[None], obstacles.mask[None], obstacles.radii)
-        reference = torch.stack([torch.zeros(2), cem.reference_end(obs)])
+        scene = cost.scene(cands.observation_at(i).sanitized())
         xi = torch.as_tensor(cands.candidates[i])
-        J[i] = cem.score(xi, torch.as_tensor(cands.residual[i]), reference, cost_obstacles).numpy()
-        free[i] = cem.collision_free(xi, cost_obstacles)[0].numpy()
+        J[i] = cost.score(xi, torch.as_tensor(cands.residual[i]), scene).numpy()
+        free[i] = cost.collision_free(xi, scene)[0].numpy()
     return J, free
 
 
@@ -661,7 +646,7 @@ def train_scorer(
     flow_model, fingerprint = load_flow(flow)
     cands = load_candidates(files, flow_model, fingerprint, candidates, cache or Path(out) / "cache", progress)
     if choose_free:
-        cands.free = cost_and_free(cands, CEMPlanner(CEMConfig()))[1]
+        cands.free = cost_and_free(cands, CrowdFMConfig().cost_function())[1]
     train, val = split_by_person(cands, val_fraction)
     meta = {"flow": fingerprint, "flow_dir": str(flow or WEIGHTS_DIR / "flow"), "files": [Path(p).stem for p in files],
             "scenes": sorted(set(cands.scene.tolist())), "samples": len(cands), "candidates": asdict(candidates)}

@@ -1,4 +1,4 @@
-"""Costs (planning/costs.py) and obstacle sets (planning/obstacles.py) against plain loop references."""
+"""Costs (planning/selection.py) and obstacle sets (planning/obstacles.py) against plain loop references."""
 
 import math
 
@@ -10,8 +10,10 @@ from hypothesis import strategies as st
 
 from crowdfm.errors import CrowdFMError
 from crowdfm.observation import Observation
-from crowdfm.planning import costs
+from crowdfm.planning import selection
 from crowdfm.planning.obstacles import build_obstacles, nearest_rows, predict
+from crowdfm.planning.selection import Clearance, CostConfig, CostFunction, SafetyModel, free_first
+from crowdfm.robot import RobotSpec
 
 
 def scene(seed, B=4, O=5, N=7, shared=True):
@@ -40,65 +42,23 @@ def loop_pairs(positions, obs, mask):
 @given(seed=st.integers(0, 10**6), shared=st.booleans(), O=st.integers(0, 5), robot=st.floats(0.1, 0.5))
 def test_collision_cost_and_clearance_match_loops(seed, shared, O, robot):
     positions, obs, mask, radii = scene(seed, O=O, shared=shared)
-    P, Ob, Ma, R = (t.numpy() for t in (positions, obs, mask, radii))
+    distance = robot + radii  # (O,) required centre distance per slot
+    P, Ob, Ma, D = (t.numpy() for t in (positions, obs, mask, distance))
     sq = np.zeros(len(P))
     clear = np.full(len(P), np.inf)
     for b, m, k, dist in loop_pairs(P, Ob, Ma):
-        a = robot + R[m]
-        sq[b] += max(0.0, 1 - dist**2 / a**2) ** 2
-        clear[b] = min(clear[b], dist - a)
-    np.testing.assert_allclose(costs.collision_cost(positions, obs, mask, radii, robot).numpy(), np.sqrt(sq), atol=1e-12)
-    np.testing.assert_allclose(costs.min_clearance(positions, obs, mask, radii, robot).numpy(), clear, atol=1e-12)
-    free = costs.is_collision_free(positions, obs, mask, radii, robot, tolerance=0.05).numpy()
-    np.testing.assert_array_equal(free, clear >= -0.05)
+        sq[b] += max(0.0, 1 - dist**2 / D[m] ** 2) ** 2
+        clear[b] = min(clear[b], dist - D[m])
+    np.testing.assert_allclose(selection.collision_cost(positions, obs, mask, distance).numpy(), np.sqrt(sq), atol=1e-12)
+    np.testing.assert_allclose(selection.min_clearance(positions, obs, mask, distance).numpy(), clear, atol=1e-12)
 
 
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10**6), shared=st.booleans(), O=st.integers(0, 5), d_safe=st.floats(0.1, 2.0))
-def test_guidance_cost_matches_loop(seed, shared, O, d_safe):
-    positions, obs, mask, _ = scene(seed, O=O, shared=shared)
-    P, Ob, Ma = (t.numpy() for t in (positions, obs, mask))
-    nearest = np.full(P.shape[:2], np.inf)
-    for b, m, k, dist in loop_pairs(P, Ob, Ma):
-        nearest[b, k] = min(nearest[b, k], dist**2)
-    expected = np.maximum(0.0, d_safe**2 - nearest).mean(axis=1)
-    np.testing.assert_allclose(costs.guidance_cost(positions, obs, mask, d_safe).numpy(), expected, atol=1e-12)
-
-
-def test_guidance_gradient_matches_finite_differences():
-    positions, obs, mask, _ = scene(1, B=2, O=4, N=6)
-    mask[:] = True
-    positions.requires_grad_(True)
-    costs.guidance_cost(positions, obs, mask, 1.5).sum().backward()
-    grad = positions.grad.clone()
-    assert grad.abs().sum() > 0
-    eps = 1e-6
-    for idx in [(0, 0, 0), (0, 3, 1), (1, 5, 0), (1, 2, 1)]:
-        p = positions.detach().clone()
-        p[idx] += eps
-        up = costs.guidance_cost(p, obs, mask, 1.5).sum()
-        p[idx] -= 2 * eps
-        down = costs.guidance_cost(p, obs, mask, 1.5).sum()
-        assert grad[idx].item() == pytest.approx(((up - down) / (2 * eps)).item(), abs=1e-6)
-
-
-def test_guidance_gradient_is_finite_with_masked_and_without_obstacles():
-    positions, obs, mask, _ = scene(2, O=3)
-    mask[:] = False
-    for o, m in ((obs, mask), (obs[:, :0], mask[:, :0])):
-        p = positions.clone().requires_grad_(True)
-        loss = costs.guidance_cost(p, o, m, 1.0)
-        loss.sum().backward()
-        assert torch.all(loss == 0) and torch.all(p.grad == 0)
-
-
-def test_collision_free_without_obstacles():
+def test_clearance_and_collision_cost_without_obstacles():
     positions = torch.zeros(3, 5, 2)
     empty = torch.zeros(1, 0, 5, 2)
     none = torch.zeros(1, 0, dtype=bool)
-    assert torch.all(costs.min_clearance(positions, empty, none, torch.zeros(0), 0.3) == float("inf"))
-    assert torch.all(costs.is_collision_free(positions, empty, none, torch.zeros(0), 0.3))
-    assert torch.all(costs.collision_cost(positions, empty, none, torch.zeros(0), 0.3) == 0)
+    assert torch.all(selection.min_clearance(positions, empty, none, torch.zeros(0)) == float("inf"))
+    assert torch.all(selection.collision_cost(positions, empty, none, torch.zeros(0)) == 0)
 
 
 def test_goal_smoothness_and_path_deviation_match_loops():
@@ -120,10 +80,10 @@ def test_goal_smoothness_and_path_deviation_match_loops():
               for b in range(B)]
     goal = [math.dist(positions[b, -1], target) for b in range(B)]
     t = torch.tensor
-    np.testing.assert_allclose(costs.path_deviation(t(positions), t(path)).numpy(), dev, atol=1e-12)
-    np.testing.assert_allclose(costs.smoothness_cost(t(acc)).numpy(), smooth, atol=1e-12)
-    np.testing.assert_allclose(costs.goal_cost(t(positions), t(target)).numpy(), goal, atol=1e-12)
-    point = costs.path_deviation(t(positions), t(path[:1])).numpy()
+    np.testing.assert_allclose(selection.path_deviation(t(positions), t(path)).numpy(), dev, atol=1e-12)
+    np.testing.assert_allclose(selection.smoothness_cost(t(acc)).numpy(), smooth, atol=1e-12)
+    np.testing.assert_allclose(selection.goal_cost(t(positions), t(target)).numpy(), goal, atol=1e-12)
+    point = selection.path_deviation(t(positions), t(path[:1])).numpy()
     np.testing.assert_allclose(point, np.linalg.norm(positions, axis=-1).mean(axis=1), atol=1e-12)
 
 
@@ -142,12 +102,13 @@ def observation(points, peds, num_points=8, num_peds=3):
 def test_build_obstacles_keeps_nearest_rows_then_peds():
     obs = observation([[3.0, 0.0], [1.0, 0.0], [0.0, 2.0], [-0.5, 0.0]], [[1.0, 1.0, 0.5, 0.0]])
     obs.points[6] = [0.1, 0.0]  # a padded slot with a value: must stay masked out
-    s = build_obstacles(obs, num_static=3, point_radius=0.1, ped_radius=0.35, dtype=torch.float64)
+    s = build_obstacles(obs, num_static=3, dtype=torch.float64)
     assert s.num_static == 3 and s.states.shape == (6, 4)
     np.testing.assert_allclose(s.states[:3, :2].numpy(), [[-0.5, 0.0], [1.0, 0.0], [0.0, 2.0]])
     assert torch.all(s.states[:3, 2:] == 0)
     np.testing.assert_array_equal(s.mask.numpy(), [True, True, True, True, False, False])
-    np.testing.assert_allclose(s.radii.numpy(), [0.1, 0.1, 0.1, 0.35, 0.35, 0.35])
+    body = SafetyModel(ped_radius=0.2, point_radius=0.0, projection=Clearance(ped=0.15, point=0.1)).body(s, "projection")
+    np.testing.assert_allclose(body.numpy(), [0.1, 0.1, 0.1, 0.35, 0.35, 0.35])
     np.testing.assert_allclose(s.states[3].numpy(), [1.0, 1.0, 0.5, 0.0])
 
 
@@ -162,7 +123,7 @@ def test_build_obstacles_pads_and_batches():
     a = observation([[1.0, 0.0]], [])
     b = observation([[2.0, 0.0], [0.5, 0.5]], [[0.0, 1.0, 0.0, -1.0]])
     s = build_obstacles([a, b], num_static=4)
-    assert s.states.shape == (2, 7, 4) and s.mask.shape == (2, 7) and s.radii.shape == (2, 7)
+    assert s.states.shape == (2, 7, 4) and s.mask.shape == (2, 7)
     np.testing.assert_array_equal(s.mask[0].numpy(), [True, False, False, False, False, False, False])
     np.testing.assert_array_equal(s.mask[1, :4].numpy(), [True, True, False, False])
     assert torch.all(s.states[~s.mask] == 0)
@@ -197,3 +158,69 @@ def test_predict_is_constant_velocity():
     assert xy.shape == (1, 2, 3, 2)
     torch.testing.assert_close(xy[0, 0], torch.tensor([[1.0, 2.0], [1.5, 1.0], [2.25, -0.5]]))
     torch.testing.assert_close(xy[0, 1], torch.zeros(3, 2))
+
+
+# -------------------------------------------------------------------------------------------------- safety model
+def test_safety_model_defaults_derive_from_the_worlds_contact_rule():
+    """Contact: robot radius + pedestrian body = the world's collision distance; each use adds its margin."""
+    from crowdfm.sim.world import WorldConfig
+
+    world, safety, robot = WorldConfig(), SafetyModel(), RobotSpec()
+    assert robot.radius + safety.ped_radius == pytest.approx(world.ped_collision_distance)
+    s = build_obstacles(observation([[1.0, 0.0]], [[2.0, 0.0, 0.0, 0.0]]), num_static=1, num_dynamic=1)
+    want = {"projection": [0.4, 0.65], "free": [0.3, 0.55], "guidance": [0.6, 0.6]}
+    for use, (point, ped) in want.items():
+        np.testing.assert_allclose(safety.distance(s, use, robot).numpy(), [point, ped], rtol=1e-6)
+    with pytest.raises(Exception, match="safety use"):
+        safety.body(s, "brake")
+
+
+@pytest.mark.parametrize("field, value", [("ped_radius", -0.1), ("point_radius", float("nan")), ("free", 0.1)])
+def test_safety_model_rejects_bad_values(field, value):
+    with pytest.raises(CrowdFMError, match=f"SafetyModel.{field}"):
+        SafetyModel(**{field: value})
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 10**6), K=st.integers(1, 9))
+def test_free_first_orders_free_then_by_rank_in_torch_and_numpy(seed, K):
+    rng = np.random.default_rng(seed)
+    rank = rng.integers(0, 4, size=(3, K)).astype(float)  # ties on purpose: the order must be stable
+    free = rng.random((3, K)) < 0.5
+    for s in range(3):
+        want = sorted(range(K), key=lambda k: (not free[s, k], rank[s, k], k))
+        assert free_first(rank[s], free[s]).tolist() == want
+        assert free_first(torch.as_tensor(rank[s]), torch.as_tensor(free[s])).tolist() == want
+    assert free_first(rank, free).tolist() == [free_first(rank[s], free[s]).tolist() for s in range(3)]
+
+
+def test_cost_function_scores_as_its_terms_and_tests_freedom_at_the_free_distance():
+    """J = residual + weighted terms; a candidate is free when it keeps the "free" distance over the horizon."""
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    obs = observation([[2.0, 0.6]], [[3.0, -0.6, 0.0, 0.0]])  # 8 point slots, then 3 pedestrian slots
+    config = CostConfig(desired_speed=0.8, w_smoothness=0.2, w_track=0.5, w_goal=1.5, w_collision=3.0)
+    cost = CostFunction(config, SafetyModel(), RobotSpec())
+    scene = cost.scene(obs)
+    coeffs = torch.as_tensor(np.stack([DEFAULT_BASIS.straight_line((0, 0), np.array(end) / 5.0) for end in
+                                       [(4.0, 0.0), (4.0, -1.2), (1.0, 0.0)]]), dtype=torch.float32)
+    residual = torch.tensor([0.0, 0.5, 1.0])
+    positions = DEFAULT_BASIS.positions_torch(coeffs)
+    acc = DEFAULT_BASIS.accelerations(coeffs.numpy())
+    ref = scene.reference
+    assert torch.allclose(ref[1], torch.tensor([0.8 * 5.0, 0.0]))  # heading +x, desired speed x horizon
+    want = (residual + 0.2 * selection.smoothness_cost(torch.as_tensor(acc, dtype=torch.float32))
+            + 0.5 * selection.path_deviation(positions, ref) + 1.5 * selection.goal_cost(positions, ref[-1])
+            + 3.0 * selection.collision_cost(positions, scene.positions, scene.obstacles.mask[None],
+                                             torch.tensor([0.4] * 8 + [0.65] * 3)))
+    torch.testing.assert_close(cost.score(coeffs, residual, scene), want)
+    free, clearance = cost.collision_free(coeffs, scene)
+    # straight ahead passes the pedestrian at 0.6 m (free distance 0.55) and the point at 0.6 m (free at 0.3);
+    # the second passes the pedestrian at 0.3 m; the third stops 1 m ahead
+    nearest = min(math.dist(p, (3.0, -0.6)) for p in positions[0].tolist())  # at the sample times
+    assert clearance[0].item() == pytest.approx(nearest - 0.55, abs=1e-5) and free.tolist() == [True, False, True]
+
+
+def test_cost_function_reference_is_capped_at_the_goal():
+    obs = Observation.empty(goal=(2.0, 0.0))
+    assert CostFunction().reference_end(obs).tolist() == pytest.approx([2.0, 0.0])

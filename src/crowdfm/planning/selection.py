@@ -1,0 +1,259 @@
+"""Choosing among candidate trajectories: the safety model, the cost function J and the "collision-free first"
+rule, shared by `cem`, the Crowd-FM planners, the expert that makes the training data, the HLP benchmark and the
+scorer's training.
+
+    safety = SafetyModel()                        # how far to stay from people and points, per use
+    cost = CostFunction(CostConfig(), safety, RobotSpec())
+    scene = cost.scene(observation)               # once per cycle: obstacles over the horizon, reference line
+    J = cost.score(coeffs, residual, scene)       # (K,) lower is better
+    free, clearance = cost.collision_free(coeffs, scene)
+    order = free_first(J, free)                   # collision-free candidates first, each group by J
+
+The safety model. Contact is the world's rule: a pedestrian is touched when the centres come closer than the
+robot radius plus `ped_radius` (0.3 + 0.2 = 0.5 m, `WorldConfig.ped_collision_distance`), a wall when it comes
+closer than the robot radius (a LiDAR point has `point_radius` 0). Each use adds its own margin to contact, for
+pedestrians and for points (`Clearance`):
+
+    use         pedestrian      point     what reads it
+    projection  0.5 + 0.15      0.3 + 0.1 the PRIEST projection's circles and the collision hinge of J
+    free        0.5 + 0.05      0.3 + 0   "collision-free" over the whole horizon (selection, `Plan.safe` of cem/crowdfm)
+    guidance    0.5 + 0.1       0.3 + 0.3 the flow guidance's hinge (`crowdfm.planning.guidance`)
+
+(These reproduce the numbers the planners used before there was one safety model; issue 14 revisits them.)
+
+Cost terms (batched torch over candidate positions (B, N, 2) at the basis times; obstacles by their predicted
+positions `obstacles_xy` (B or 1, O, N, 2), a mask (B or 1, O) and the required centre distance per slot
+`distance` (O,) or (B or 1, O)); lower is better; all differentiable in `positions`:
+    J = residual + w_smoothness (||xddot|| + ||yddot||) + w_track path deviation from the reference line
+        + w_goal ||end - reference end|| + w_collision ||max(0, 1 - dist^2 / a^2)||      (PRIEST's J)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from crowdfm.errors import ConfigError
+from crowdfm.observation import Observation
+from crowdfm.planning.obstacles import ObstacleSet, build_obstacles
+from crowdfm.robot import RobotSpec
+from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
+
+USES = ("projection", "free", "guidance")
+
+
+def _check_nonnegative(owner: str, **values) -> None:
+    for name, v in values.items():
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+            raise ConfigError(f"{owner}.{name} must be a finite number >= 0, got {v!r}")
+
+
+# ---------------------------------------------------------------------------------------------- safety model
+@dataclass(frozen=True)
+class Clearance:
+    """Extra centre distance beyond contact, m, that one use of the safety model asks for."""
+
+    ped: float
+    """beyond contact with a pedestrian"""
+    point: float
+    """beyond contact with a LiDAR point (a wall)"""
+
+    def __post_init__(self):
+        _check_nonnegative("Clearance", ped=self.ped, point=self.point)
+
+
+@dataclass(frozen=True)
+class SafetyModel:
+    """How far a trajectory keeps from pedestrians and points, for each use (see the module docstring)."""
+
+    ped_radius: float = 0.2
+    """a pedestrian's body radius, m: with the robot radius the world's contact distance (0.5 m)"""
+    point_radius: float = 0.0
+    """a LiDAR point's radius, m: contact at the robot radius, the world's wall rule"""
+    projection: Clearance = field(default_factory=lambda: Clearance(ped=0.15, point=0.1))
+    """margins of the projection's circles and of the collision hinge in J"""
+    free: Clearance = field(default_factory=lambda: Clearance(ped=0.05, point=0.0))
+    """margins of the collision-free test"""
+    guidance: Clearance = field(default_factory=lambda: Clearance(ped=0.1, point=0.3))
+    """margins of the flow guidance's hinge"""
+
+    def __post_init__(self):
+        _check_nonnegative("SafetyModel", ped_radius=self.ped_radius, point_radius=self.point_radius)
+        for use in USES:
+            if not isinstance(getattr(self, use), Clearance):
+                raise ConfigError(f"SafetyModel.{use} must be a Clearance, got {getattr(self, use)!r}")
+
+    def body(self, obstacles: ObstacleSet, use: str) -> torch.Tensor:
+        """Per slot the obstacle's radius as `use` sees it, body + margin, without the robot (..., O)."""
+        if use not in USES:
+            raise ConfigError(f"safety use must be one of {USES}, got {use!r}")
+        margin = getattr(self, use)
+        point, ped = self.point_radius + margin.point, self.ped_radius + margin.ped
+        slots = obstacles.mask.shape[-1]
+        per_slot = torch.full(obstacles.mask.shape, ped, dtype=obstacles.states.dtype, device=obstacles.states.device)
+        per_slot[..., : min(obstacles.num_static, slots)] = point
+        return per_slot
+
+    def distance(self, obstacles: ObstacleSet, use: str, robot: RobotSpec) -> torch.Tensor:
+        """Per slot the centre distance `use` asks for, robot radius + body + margin (..., O)."""
+        return robot.radius + self.body(obstacles, use)
+
+
+# ---------------------------------------------------------------------------------------------- cost terms
+def sq_dist(positions: torch.Tensor, obstacles_xy: torch.Tensor) -> torch.Tensor:
+    """Squared distance of every waypoint (B, N, 2) to every obstacle (B|1, O, N, 2) at the same time: (B, O, N)."""
+    # x and y first and contiguous: torch on CPU is slow at elementwise work over a trailing axis of size 2.
+    p = positions.permute(2, 0, 1).contiguous()[:, :, None, :]  # (2, B, 1, N)
+    d = p - obstacles_xy.permute(3, 0, 1, 2).contiguous()  # (2, B, O, N)
+    return torch.square(d[0]).addcmul_(d[1], d[1])
+
+
+def _slots(distance: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A required distance per slot (O,) or (B|1, O), shaped to broadcast against (B, O, N): (B|1, O, 1)."""
+    distance = torch.as_tensor(distance, dtype=like.dtype, device=like.device)
+    return (distance[None] if distance.ndim == 1 else distance)[..., None]
+
+
+def collision_cost(positions, obstacles_xy, mask, distance) -> torch.Tensor:
+    """PRIEST's obstacle cost: || max(0, f) ||_2 over every (obstacle, time), f = 1 - dist^2 / a^2 with a the
+    required centre distance of the slot (f > 0 inside the circle). Returns (B,)."""
+    a = _slots(distance, positions)
+    f = (1 - sq_dist(positions, obstacles_xy) / (a * a)).clamp(min=0.0) * mask[..., None]  # (B, O, N)
+    return torch.sqrt((f * f).sum(dim=(1, 2)))
+
+
+def min_clearance(positions, obstacles_xy, mask, distance) -> torch.Tensor:
+    """Smallest centre distance minus the required one over every active slot and time: min over (m, k) of
+    ||p_k - o_m(t_k)|| - distance_m; +inf without obstacles. Returns (B,)."""
+    if obstacles_xy.shape[-3] == 0:
+        return positions.new_full((positions.shape[0],), float("inf"))
+    gap = torch.sqrt(sq_dist(positions, obstacles_xy)) - _slots(distance, positions)  # (B, O, N)
+    return gap.masked_fill(~mask[..., None], float("inf")).flatten(1).amin(dim=1)
+
+
+def goal_cost(positions, target) -> torch.Tensor:
+    """Distance of the end point to `target` (2,) or (B, 2): (B,)."""
+    target = torch.as_tensor(target, dtype=positions.dtype, device=positions.device)
+    return torch.linalg.vector_norm(positions[:, -1] - target, dim=-1)
+
+
+def path_deviation(positions, path) -> torch.Tensor:
+    """Mean over waypoints of the distance to the polyline `path` (R, 2) (R >= 1; R = 1 is a point): (B,)."""
+    path = torch.as_tensor(path, dtype=positions.dtype, device=positions.device)
+    if path.shape[0] == 1:
+        return torch.linalg.vector_norm(positions - path[0], dim=-1).mean(dim=1)
+    start, seg = path[:-1], path[1:] - path[:-1]  # (S, 2) each
+    rel = positions[:, :, None, :] - start  # (B, N, S, 2)
+    length2 = (seg * seg).sum(dim=-1).clamp(min=1e-12)  # (S,)
+    u = ((rel * seg).sum(dim=-1) / length2).clamp(0.0, 1.0)  # (B, N, S) position along each segment
+    gap = rel - u[..., None] * seg  # (B, N, S, 2)
+    return torch.sqrt((gap * gap).sum(dim=-1)).amin(dim=2).mean(dim=1)
+
+
+def smoothness_cost(accelerations) -> torch.Tensor:
+    """PRIEST's smoothness: ||xddot||_2 + ||yddot||_2 over the N times, accelerations (B, N, 2): (B,)."""
+    return torch.linalg.vector_norm(accelerations, dim=1).sum(dim=-1)
+
+
+# ---------------------------------------------------------------------------------------------- the rule
+def free_first(rank, free):
+    """The candidates' order (..., K): collision-free ones first, each group by ascending `rank` (stable, so
+    equal ranks keep their index order). rank (..., K) float, free (..., K) bool; torch or numpy in, the same out."""
+    if isinstance(rank, np.ndarray):
+        return free_first(torch.as_tensor(rank), torch.as_tensor(free)).numpy()
+    order = torch.argsort(rank, dim=-1, stable=True)
+    blocked = (~torch.gather(free, -1, order)).to(torch.int8)
+    return torch.gather(order, -1, torch.argsort(blocked, dim=-1, stable=True))
+
+
+# ---------------------------------------------------------------------------------------------- cost function
+@dataclass(frozen=True)
+class CostConfig:
+    """The weights of J and its reference line."""
+
+    desired_speed: float = 1.0
+    """speed that sets the reference length, m/s"""
+    w_smoothness: float = 0.1
+    """weight of ||xddot|| + ||yddot|| in J"""
+    w_track: float = 0.3
+    """weight of the mean distance to the reference line in J"""
+    w_goal: float = 2.0
+    """weight of the end point's distance to the reference end in J"""
+    w_collision: float = 5.0
+    """weight of the collision hinge ||max(0, 1 - dist^2/a^2)|| in J"""
+
+    def __post_init__(self):
+        if isinstance(self.desired_speed, bool) or not (np.isfinite(self.desired_speed) and self.desired_speed > 0):
+            raise ConfigError(f"CostConfig.desired_speed must be a positive finite number, got {self.desired_speed!r}")
+        _check_nonnegative("CostConfig", w_smoothness=self.w_smoothness, w_track=self.w_track, w_goal=self.w_goal,
+                           w_collision=self.w_collision)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What the cost function needs of one observation, built once per cycle by `CostFunction.scene`."""
+
+    obstacles: ObstacleSet
+    """the obstacle slots (O,) the costs look at"""
+    positions: torch.Tensor
+    """(1, O, N, 2) their positions at the basis times (points still, pedestrians at constant velocity)"""
+    reference: torch.Tensor
+    """(2, 2) the reference line: from the robot to the reference end"""
+    hinge_distance: torch.Tensor
+    """(O,) the collision hinge's circle radius per slot (safety use "projection")"""
+    free_distance: torch.Tensor
+    """(O,) the collision-free test's centre distance per slot (safety use "free")"""
+
+
+class CostFunction:
+    """J, the collision-free test and the reference line of one configuration (see the module docstring)."""
+
+    def __init__(self, config: CostConfig = CostConfig(), safety: SafetyModel = SafetyModel(),
+                 robot: RobotSpec = RobotSpec(), basis: BernsteinBasis = DEFAULT_BASIS):
+        for name, value, cls in (("config", config, CostConfig), ("safety", safety, SafetyModel),
+                                 ("robot", robot, RobotSpec)):
+            if not isinstance(value, cls):
+                raise ConfigError(f"CostFunction {name} must be a {cls.__name__}, got {value!r}")
+        self.config, self.safety, self.robot, self.basis = config, safety, robot, basis
+        self._Pddot = basis.torch_matrices(torch.float32)[2]  # (N, n+1)
+        self._times = torch.as_tensor(basis.times, dtype=torch.float32)
+
+    def reference_end(self, obs: Observation) -> torch.Tensor:
+        """End of the reference line (2,): along `heading`, desired_speed * horizon long, capped at the goal distance."""
+        heading = np.asarray(obs.heading, np.float64)
+        norm = np.linalg.norm(heading)
+        heading = heading / norm if norm > 1e-9 else np.array([1.0, 0.0])
+        length = min(self.config.desired_speed * self.basis.horizon, float(np.linalg.norm(obs.goal)))
+        return torch.as_tensor(heading * length, dtype=torch.float32)
+
+    def scene(self, obs: Observation, obstacles: ObstacleSet | None = None) -> Scene:
+        """The scene of a sanitized observation; `obstacles` defaults to every point and pedestrian of it."""
+        obstacles = build_obstacles(obs) if obstacles is None else obstacles
+        return Scene(
+            obstacles=obstacles,
+            positions=obstacles.predict(self._times)[None],
+            reference=torch.stack([torch.zeros(2), self.reference_end(obs)]),
+            hinge_distance=self.safety.distance(obstacles, "projection", self.robot),
+            free_distance=self.safety.distance(obstacles, "free", self.robot),
+        )
+
+    def score(self, coeffs: torch.Tensor, residual: torch.Tensor, scene: Scene) -> torch.Tensor:
+        """J (E,) of candidates coeffs (E, 2, n+1) with their projection residuals (E,)."""
+        cfg = self.config
+        positions = self.basis.positions_torch(coeffs)  # (E, N, 2)
+        acc = torch.einsum("kn,edn->ekd", self._Pddot, coeffs)  # (E, N, 2)
+        mask = scene.obstacles.mask[None]
+        return (residual
+                + cfg.w_smoothness * smoothness_cost(acc)
+                + cfg.w_track * path_deviation(positions, scene.reference)
+                + cfg.w_goal * goal_cost(positions, scene.reference[-1])
+                + cfg.w_collision * collision_cost(positions, scene.positions, mask, scene.hinge_distance))
+
+    def collision_free(self, coeffs: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+        """(free (E,) bool, clearance (E,) m): the smallest centre distance beyond the "free" one over the whole
+        horizon against every obstacle of the scene; free where it is >= 0."""
+        clearance = min_clearance(self.basis.positions_torch(coeffs), scene.positions, scene.obstacles.mask[None],
+                                  scene.free_distance)
+        return clearance >= 0, clearance
