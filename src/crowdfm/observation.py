@@ -1,6 +1,6 @@
 """What a planner sees in one cycle, in the ego frame (robot at the origin, x forward, y left).
 
-Everything is numpy float32 with explicit masks for padded sets (DESIGN.md). The gymnasium environment
+Everything is numpy float32 with explicit masks for padded sets (docs/ARCHITECTURE.md "Conventions"). The gymnasium environment
 returns ``Observation.as_dict()``; planners take an ``Observation``.
 """
 

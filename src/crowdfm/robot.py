@@ -2,7 +2,7 @@
 the cost function, the controller and every baseline.
 
 Defaults: a differential-drive robot of radius 0.3 m at up to 1 m/s and 1 m/s^2 (CrowdSurfer's PRIEST
-configuration, DESIGN.md "The robot"), 1.5 rad/s and 3 rad/s^2 of turn. `v_reverse` is the largest backward
+configuration), 1.5 rad/s and 3 rad/s^2 of turn. `v_reverse` is the largest backward
 speed (0: the robot cannot reverse; a Pioneer 3-DX can).
 """
 

@@ -1,4 +1,4 @@
-"""Bernstein-polynomial trajectories (DESIGN.md "Conventions").
+"""Bernstein-polynomial trajectories (docs/ARCHITECTURE.md "Conventions").
 
 A trajectory is xi = [c_x (n+1), c_y (n+1)]: Bernstein coefficients of order n (default 10) over a horizon
 of T seconds (default 5), sampled at N times t_k = T * tau_k with tau_k = linspace(0, 1, N).
@@ -61,7 +61,7 @@ class BernsteinBasis:
     num_samples: int = 50
     """number N of evaluation times over [0, T]"""
     smoothness: float = 0.01
-    """weight of the acceleration term in the least-squares fit. DESIGN.md's formula has weight 1, but with
+    """weight of the acceleration term in the least-squares fit. the plain formula has weight 1, but with
     Pddot in m/s^2 over a 5 s horizon that pulls a fit of a braking or turning robot 0.3-0.5 m off its path;
     0.01 keeps the error under ~0.1 m while still damping noise"""
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False, hash=False)
@@ -102,7 +102,7 @@ class BernsteinBasis:
 
     @cached_property
     def fit_matrix(self) -> np.ndarray:
-        """(n+1, N): c = fit_matrix @ x, the regularised least-squares fit of DESIGN.md."""
+        """(n+1, N): c = fit_matrix @ x, the regularised least-squares fit (docs/ARCHITECTURE.md "Conventions")."""
         P, A = self.P, self.Pddot
         lhs = P.T @ P + 1e-4 * np.eye(self.num_coeffs) + self.smoothness * A.T @ A
         return np.linalg.solve(lhs, P.T)

@@ -15,18 +15,16 @@ from crowdfm.data.human import human_samples
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.eval.hlp import SELECTORS, choose, cost_and_free, hlp, hlp_distance, scene_hlp
 from crowdfm.models.checkpoint import save_model
-from crowdfm.models.encoders import EncoderConfig
-from crowdfm.models.flow import FlowModel, FlowModelConfig
+from crowdfm.models.flow import FlowModel
 from crowdfm.models.inputs import observation_batch
-from crowdfm.models.scorer import Scorer, ScorerConfig
+from crowdfm.models.scorer import Scorer
 from crowdfm.models.scorer_checkpoint import load_scorer_meta, save_scorer
-from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.train.scorer import HUMAN, OBS_KEYS, CandidateSet, TrainScorerConfig, choosable, evaluate, fit_scorer
 from crowdfm.trajectory import DEFAULT_BASIS
 
-from tiny_configs import TINY_ENCODER as ENCODER, TINY_FLOW_ONE_LEVEL, TINY_SCORER
+from tiny_configs import TINY_FLOW_ONE_LEVEL, TINY_SCORER
 
 TIMES = DEFAULT_BASIS.times  # (50,)
 K = 8

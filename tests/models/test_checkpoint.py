@@ -11,7 +11,6 @@ from crowdfm.errors import CheckpointError
 from crowdfm.models.checkpoint import (
     atomic_write, load_config, load_model, load_training_state, save_model, save_training_state,
 )
-from crowdfm.models.encoders import EncoderConfig
 from crowdfm.models.flow import FlowModel, FlowModelConfig, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.unet import UNetConfig

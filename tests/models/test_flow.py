@@ -10,13 +10,10 @@ from hypothesis import strategies as st
 from torch import nn
 
 from crowdfm.errors import ConfigError
-from crowdfm.models.encoders import EncoderConfig
 from crowdfm.models.flow import Context, FlowModel, FlowModelConfig, cfm_loss, conditional_path, ot_permutation, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.normalizer import Normalizer
-from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
-from crowdfm.trajectory import DEFAULT_BASIS
 
 from tiny_configs import TINY_FLOW as TINY
 

@@ -11,11 +11,10 @@ from safetensors.torch import load_file, save_file
 from crowdfm.errors import CheckpointError
 from crowdfm.models.checkpoint import save_model
 from crowdfm.models.encoders import EncoderConfig
-from crowdfm.models.flow import FlowModel, FlowModelConfig
+from crowdfm.models.flow import FlowModel
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.scorer import Scorer, ScorerConfig
 from crowdfm.models.scorer_checkpoint import load_scorer, load_scorer_config, load_scorer_meta, save_scorer
-from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig

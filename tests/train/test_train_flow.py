@@ -9,7 +9,6 @@ from torch.utils.data import Dataset
 
 from crowdfm.errors import ConfigError, DataError
 from crowdfm.models.checkpoint import load_model
-from crowdfm.models.encoders import EncoderConfig
 from crowdfm.models.flow import FlowModelConfig, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.unet import UNetConfig

@@ -15,11 +15,10 @@ from crowdfm.data.human import human_samples
 from crowdfm.errors import CrowdFMError, CheckpointError, ConfigError, DataError
 from crowdfm.models.checkpoint import load_training_state, save_model
 from crowdfm.models.encoders import EncoderConfig
-from crowdfm.models.flow import FlowModel, FlowModelConfig
+from crowdfm.models.flow import FlowModel
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.scorer import ScorerConfig, closest_candidate
 from crowdfm.models.scorer_checkpoint import load_scorer, load_scorer_meta
-from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig

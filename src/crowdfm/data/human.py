@@ -1,4 +1,4 @@
-"""Human episodes from the ETH/UCY pedestrian recordings (DESIGN.md "Human-likeness").
+"""Human episodes from the ETH/UCY pedestrian recordings (docs/ARCHITECTURE.md "Learning").
 
 Every recorded person, at every frame with enough history and a full future horizon, becomes one sample seen
 from that person's point of view, as if they were the robot:

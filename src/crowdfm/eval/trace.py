@@ -4,7 +4,7 @@ A trace is saved as one ``.npz`` (``DIR/traces/episode_XXXX.npz``) and is enough
 (`outcome_from_trace`), every metric (`crowdfm.eval.metrics`) and the animation (`crowdfm.viz.episode`) without
 the simulator. Frame 0 is the state after ``World.reset``; frames 1.. follow each simulation substep.
 
-The outcome rules (DESIGN.md "Outcomes"), re-implemented here on purpose rather than imported from the world,
+The outcome rules (docs/ARCHITECTURE.md "The world"), re-implemented here on purpose rather than imported from the world,
 so that a trace checks the simulator: after each substep, in this order,
 pedestrian collision (a valid pedestrian's centre closer than ``ped_collision_distance``),
 wall collision (a wall segment closer to the robot centre than ``robot_radius``),

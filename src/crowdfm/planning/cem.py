@@ -1,4 +1,4 @@
-"""Planner "cem": PRIEST's sampling optimiser, a cross-entropy method around the projection (DESIGN.md).
+"""Planner "cem": PRIEST's sampling optimiser, a cross-entropy method around the projection (docs/ARCHITECTURE.md).
 
 One cycle:
 1. Obstacles from the observation (non-finite points/tracks masked; a non-finite robot state raises): the

@@ -1,4 +1,4 @@
-"""PRIEST projection (DESIGN.md "PRIEST projection, as the public code does it"), batched in torch over B samples.
+"""PRIEST projection (docs/ARCHITECTURE.md "PRIEST projection"), batched in torch over B samples.
 
 For each candidate c_bar (Bernstein coefficients, ego frame) find a nearby trajectory c that meets the initial
 state exactly and the obstacle, speed and acceleration constraints approximately:
@@ -148,7 +148,6 @@ class Projection:
         terms of the final residual. Not differentiable (runs under no_grad).
         Non-finite coeffs, init, radii, end or active obstacles raise CrowdFMError naming the argument.
         """
-        cfg = self.config
         coeffs, init, obstacles, mask, radii, end = self._validate(coeffs, init, obstacles, mask, radii, end)
         out = self._iterate(coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix=False)
         if not bool(torch.isfinite(out[0]).all()):  # rare: a sample exactly on an active obstacle centre

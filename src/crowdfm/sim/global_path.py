@@ -1,4 +1,4 @@
-"""The global path on the static map and the subgoal on it (DESIGN.md "The robot and the world").
+"""The global path on the static map and the subgoal on it (docs/ARCHITECTURE.md "The world").
 
 `OccupancyGrid.from_walls` rasterises the wall segments and inflates them by the robot radius (a Euclidean
 distance transform). `GlobalPlanner` searches the free cells, 8-connected (a diagonal move needs both cells

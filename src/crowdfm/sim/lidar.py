@@ -1,4 +1,4 @@
-"""2D LiDAR: ray casting against wall segments and circular bodies (DESIGN.md "The robot and the world").
+"""2D LiDAR: ray casting against wall segments and circular bodies (docs/ARCHITECTURE.md "The world").
 
 Walls and circles are moved into the ego frame once per scan, so the beam directions are precomputed.
 Obstacles beyond range are dropped; each remaining one is intersected only with the beams inside its angular

@@ -1,4 +1,4 @@
-"""What the robot's perception hands the planner (DESIGN.md "The robot and the world").
+"""What the robot's perception hands the planner (docs/ARCHITECTURE.md "The world").
 
 - `downsample_points`: the LiDAR point cloud on a voxel grid (one point per occupied voxel: the centroid of the
   points in it, as PCL's / Open3D's voxel filters do), then the `num_points` nearest to the robot, nearest first,

@@ -1,4 +1,4 @@
-"""Differential-drive (unicycle) robot with velocity and acceleration limits (DESIGN.md "The robot")."""
+"""Differential-drive (unicycle) robot with velocity and acceleration limits."""
 
 from __future__ import annotations
 

@@ -6,7 +6,7 @@
         obs, outcome = world.step(v, omega)      # one 0.1 s control step = `substeps` simulation steps
         if outcome: break                         # "success" | "collision_pedestrian" | "collision_wall" | "timeout"
 
-The outcome is checked at every simulation substep (DESIGN.md "Outcomes"); every substep is recorded in
+The outcome is checked at every simulation substep (docs/ARCHITECTURE.md "The world"); every substep is recorded in
 `frames`, so a trace holds everything needed to recompute the outcome. Within one substep a collision is
 reported before a success (the conservative reading).
 """

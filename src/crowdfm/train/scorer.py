@@ -69,6 +69,7 @@ from crowdfm.planning.crowdfm_planner import CrowdFMConfig, CrowdFMPlanner
 from crowdfm.planning.guidance import GuidanceConfig
 from crowdfm.planning.projection import ProjectionConfig
 from crowdfm.planning.selection import CostFunction
+from crowdfm.trajectory import DEFAULT_BASIS
 
 CHUNK = 128
 """samples per cache file"""
