@@ -35,9 +35,11 @@ import numpy as np
 
 from crowdfm.data.store import MAX_MODES, ExpertSample, ShardStore, make_schema, stack_samples
 from crowdfm.errors import ConfigError, DataError, ScenarioError
+from crowdfm.io import ensure_output_dir
 from crowdfm.planning.base import Plan, available_planners, make_planner
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
 from crowdfm.planning.controller import Controller
+from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads, set_torch_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 EPISODE_SEED_BASE = 10**6
@@ -299,12 +301,6 @@ def run_episode(config: GenerateConfig, item: WorkItem) -> EpisodeResult:
 
 
 # ------------------------------------------------------------------------------------------------ the job
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 class _InProcess:
     """The executor interface, run in this process (workers=0): for tests and debugging."""
 
@@ -338,9 +334,11 @@ def _open_store(out: Path, config: GenerateConfig) -> ShardStore:
     return store
 
 
-def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int = 2, progress: bool = True) -> dict:
+def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int = 2, progress: bool = True,
+             torch_threads: int = DEFAULT_TORCH_THREADS) -> dict:
     """Generate (or resume, or extend) the dataset at `out` until it holds >= `samples` samples. Returns a
-    summary of this run (also appended to the manifest's meta["runs"])."""
+    summary of this run (also appended to the manifest's meta["runs"]). Every process that plans (this one with
+    workers=0, else each worker) runs torch at `torch_threads` threads (crowdfm.threads)."""
     import torch
     from tqdm import tqdm
 
@@ -348,16 +346,18 @@ def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int
         raise ConfigError(f"samples must be an integer >= 1, got {samples!r}")
     if not (isinstance(workers, int) and workers >= 0):
         raise ConfigError(f"workers must be an integer >= 0 (0: in this process), got {workers!r}")
-    store = _open_store(Path(out), config)
+    check_threads(torch_threads)
+    store = _open_store(ensure_output_dir(out, "out"), config)
     start_samples, start_time = store.num_samples, time.perf_counter()
     outcomes: Counter = Counter()
     unlabelled = steps = 0
     threads = torch.get_num_threads()
     if workers == 0:
-        torch.set_num_threads(1)
+        set_torch_threads(torch_threads)
         pool = _InProcess()
     else:
-        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker)
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=set_torch_threads,
+                                   initargs=(torch_threads,))
     bar = tqdm(total=samples, initial=min(start_samples, samples), unit="sample", disable=not progress)
     pending: deque = deque()
     items = itertools.count(store.meta["next_item"])
@@ -415,6 +415,7 @@ def generate_data(
     label_every: int = 5,
     max_steps: int = 300,
     expert_preset: str = "fast",
+    torch_threads: int = DEFAULT_TORCH_THREADS,
 ) -> int:
     """Make the expert dataset: closed-loop rollouts labelled by the cem expert, in resumable HDF5 shards.
 
@@ -429,10 +430,11 @@ def generate_data(
         label_every: control steps between labelled states.
         max_steps: control steps per episode at most.
         expert_preset: the cem expert's preset.
+        torch_threads: torch threads of each process that plans (this one with --workers 0, else each worker).
     """
     config = GenerateConfig(seed=seed, worlds=tuple(worlds), episodes_per_shard=episodes_per_shard,
                             label_every=label_every, max_steps=max_steps, expert_preset=expert_preset)
-    run = generate(out, samples, config, workers=workers)
+    run = generate(out, samples, config, workers=workers, torch_threads=torch_threads)
     print(f"{run['samples']} new samples in {run['seconds']:.1f} s: {run['samples_per_second']:.1f} samples/s "
           f"with {workers} workers; {run['total_samples']} in {out}; outcomes {run['outcomes']}")
     return 0

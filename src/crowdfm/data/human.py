@@ -51,6 +51,9 @@ from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 Tracks = dict[int, tuple[np.ndarray, np.ndarray]]
 """pedestrian id -> (frames (T,) int64 increasing, positions (T, 2) float64 metres)"""
 
+MAX_VALUE = 1e6
+"""largest frame number, id or coordinate (m) accepted in a file: beyond it velocities overflow float64 squares"""
+
 HISTORY_STEPS = 2
 """frame steps of history a sample needs: one for the velocity, one more for the acceleration"""
 
@@ -138,14 +141,17 @@ def scene_name(path: str | Path) -> str:
 def load_tracks(path: str | Path) -> Tracks:
     """Read a whitespace-separated `frame pedestrian_id x y` file into per-pedestrian tracks sorted by frame.
 
-    A malformed line (wrong column count, non-numeric, non-finite, non-integer frame or id) or a repeated
-    (frame, id) raises DataError naming the file and line number.
+    A malformed line (wrong column count, non-numeric, non-finite or beyond +-MAX_VALUE, non-integer frame or id)
+    or a repeated (frame, id) raises DataError naming the file and line number.
     """
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as e:
-        raise DataError(f"cannot read human trajectory file {path}: {e}") from e
+        raise DataError(f"cannot read human trajectory file {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise DataError(f"human trajectory file {path} is not a text file (byte {e.start}: "
+                        f"{e.object[e.start:e.start + 1]!r} is not {e.encoding})") from None
     rows, lines = [], []
     for lineno, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
@@ -163,6 +169,7 @@ def load_tracks(path: str | Path) -> Tracks:
     data = np.asarray(rows)  # (R, 4)
     line_of = np.asarray(lines)  # (R,)
     for bad, what in ((~np.isfinite(data).all(axis=1), "non-finite value"),
+                      ((np.abs(data) > MAX_VALUE).any(axis=1), f"value beyond +-{MAX_VALUE:g} (frames, ids, metres)"),
                       ((data[:, :2] != np.round(data[:, :2])).any(axis=1), "frame and pedestrian id must be integers")):
         if bad.any():
             k = int(np.argmax(bad))

@@ -25,7 +25,6 @@ the robot: "expert", "noisy", "dwa", ...).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ import h5py
 import numpy as np
 
 from crowdfm.errors import DataError
+from crowdfm.io import file_sha256, remove_stale_temporaries, write_json_atomic  # noqa: F401 (file_sha256 is API)
 from crowdfm.observation import NUM_PEDS, NUM_POINTS, Observation
 from crowdfm.trajectory import DEFAULT_BASIS
 
@@ -182,14 +182,6 @@ def schema_of(columns: dict[str, np.ndarray]) -> dict[str, tuple[tuple[int, ...]
     }
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _fsync_replace(tmp: Path, final: Path) -> None:
     """Flush `tmp` to disk and atomically rename it to `final` (then flush the directory entry)."""
     with open(tmp, "rb") as f:
@@ -300,9 +292,7 @@ class ShardStore:
             "num_samples": self.num_samples,
             "meta": self.meta,
         }
-        tmp = self.root / (MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=1))
-        _fsync_replace(tmp, self.root / MANIFEST)
+        write_json_atomic(self.root / MANIFEST, manifest, indent=1, fsync=True)
 
     def append(self, columns: dict[str, np.ndarray], name: str | None = None) -> ShardInfo:
         """Write `columns` as a new shard (default name shard_NNNNN.h5) and record it in the manifest."""
@@ -331,8 +321,6 @@ class ShardStore:
         return cols
 
     def remove_stale_temporaries(self) -> list[str]:
-        """Delete *.tmp files left by a killed writer; returns their names."""
-        stale = sorted(p.name for p in self.root.glob("*.tmp"))
-        for name in stale:
-            (self.root / name).unlink()
-        return stale
+        """Delete the temporary files left by killed writers (crowdfm.io.remove_stale_temporaries); returns
+        their names."""
+        return remove_stale_temporaries(self.root)

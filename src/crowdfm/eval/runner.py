@@ -9,8 +9,10 @@ Episode i runs with seed S + i, so every planner meets the same crowd. The outpu
     DIR/results.json                 all finished episodes and the summary, rebuilt after each episode
     DIR/renders/episode_XXXX.gif     with --render, and DIR/paths.png (all episodes' robot paths)
 
-An episode whose trace and results file exist is not run again, so a killed run loses at most the episodes
-in progress.
+An episode whose results file parses and whose trace loads is not run again, so a killed run loses at most the
+episodes in progress; a damaged one is run again after a one-line warning, and temporary files of killed
+writers are deleted when the run resumes. Each planning process runs torch at `torch_threads` threads
+(crowdfm.threads).
 """
 
 from __future__ import annotations
@@ -20,20 +22,26 @@ import dataclasses
 import inspect
 import json
 import multiprocessing
-import os
+import sys
 import time
+import types
+import typing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from crowdfm.errors import ConfigError
+from crowdfm.errors import ConfigError, DataError
 from crowdfm.eval.metrics import episode_metrics, summarize
 from crowdfm.eval.trace import Trace
-from crowdfm.planning.base import Plan, Planner, make_planner
+from crowdfm.io import ensure_output_dir, remove_stale_temporaries, write_json_atomic
+from crowdfm.planning.base import _REGISTRY, Plan, Planner, make_planner
 from crowdfm.planning.controller import Controller, ControllerConfig
+from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads, set_torch_threads
+from crowdfm.threads import torch_threads as pinned_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 MAX_CANDIDATES = 16
@@ -79,11 +87,18 @@ class RunSpec:
 def build_planner(name: str, overrides: dict) -> Planner:
     """make_planner(name, ...) with `overrides`: a key the planner's constructor takes goes to it as is
     (config="fast"); any other key is a field of the planner's `config` dataclass, dotted for nested ones
-    (steer.turn_time=0.3), replaced before the planner is built again."""
+    (steer.turn_time=0.3), replaced before the planner is built again. Every value is checked against the
+    constructor parameter's or the field's type annotation first (`check_type`): ConfigError naming the key."""
     planner = make_planner(name)
-    takes = inspect.signature(type(planner)).parameters
+    factory = _REGISTRY[name]  # the class, or the function make_planner calls (crowdfm's variants)
+    takes = {k for k, p in inspect.signature(factory).parameters.items()
+             if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
     direct = {k: v for k, v in overrides.items() if k in takes}
     fields_ = {k: v for k, v in overrides.items() if k not in takes}
+    hints = _hints(factory.__init__ if isinstance(factory, type) else factory)
+    for key, value in direct.items():
+        check_type(value, hints.get(key, Any), f"planner_config {key}",
+                   " (set the fields of the planner's config as FIELD=VALUE)" if key == "config" else "")
     if direct:
         planner = make_planner(name, **direct)
     if not fields_:
@@ -91,12 +106,74 @@ def build_planner(name: str, overrides: dict) -> Planner:
     return make_planner(name, **{**direct, "config": _replace_fields(getattr(planner, "config", None), fields_)})
 
 
+def _hints(obj) -> dict:
+    """The resolved type annotations of a function or class (empty when they cannot be resolved)."""
+    try:
+        return typing.get_type_hints(obj)
+    except Exception:  # an annotation naming something the module does not import: leave it unchecked
+        return {}
+
+
+def _type_name(tp) -> str:
+    """int, float, DWAConfig or None, one of 'cost', 'scorer', tuple[float, float], ..."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in args)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if tp is type(None) or tp is None:
+        return "None"
+    if origin is not None:
+        return f"{getattr(origin, '__name__', origin)}[{', '.join('...' if a is Ellipsis else _type_name(a) for a in args)}]"
+    return getattr(tp, "__name__", str(tp))
+
+
+def check_type(value, tp, where: str, hint: str = "") -> None:
+    """ConfigError naming `where`, the value and the expected type unless `value` fits the annotation `tp`
+    (`hint` is appended to the message).
+
+    Handled: int, float, bool, str, None, Optional/unions, Literal, tuple[...] and list[...], dataclasses and
+    other classes (isinstance). A bool is not an int (True is not K = 1); an int is fine for a float."""
+    if not _fits(value, tp):
+        raise ConfigError(f"{where} must be {_type_name(tp)}, got {value!r} ({type(value).__name__}){hint}")
+
+
+def _fits(value, tp) -> bool:
+    if tp is Any or tp is inspect.Parameter.empty or isinstance(tp, (str, typing.TypeVar)):
+        return True
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if origin is typing.Literal:
+        return any(type(value) is type(a) and value == a for a in args)
+    if tp is type(None) or tp is None:
+        return value is None
+    if tp is bool:
+        return isinstance(value, (bool, np.bool_))
+    if tp is int:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if tp is float:
+        return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if origin in (tuple, list):
+        if not isinstance(value, (tuple, list)):
+            return False
+        if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+            return len(value) == len(args) and all(_fits(v, a) for v, a in zip(value, args))
+        return all(_fits(v, args[0]) for v in value) if args else True
+    if origin is not None:  # dict[...], Callable[...], ...: the container type only
+        return isinstance(value, origin) if isinstance(origin, type) else True
+    if isinstance(tp, type):
+        return isinstance(value, tp)
+    return True
+
+
 def _replace_fields(config, overrides: dict, prefix: str = ""):
     """A copy of the dataclass `config` with overrides {"field": v, "nested.field": v} applied; `prefix` is the
-    dotted path to `config` for error messages."""
+    dotted path to `config` for error messages. Each value is checked against the field's type first."""
     if not dataclasses.is_dataclass(config):
         raise ConfigError(f"planner_config {sorted(overrides)} needs a planner config dataclass, got {config!r}")
     names = [f.name for f in dataclasses.fields(config)]
+    hints = _hints(type(config))
     changes, nested = {}, {}
     for key, value in overrides.items():
         head, _, rest = key.partition(".")
@@ -106,8 +183,14 @@ def _replace_fields(config, overrides: dict, prefix: str = ""):
         if rest:
             nested.setdefault(head, {})[rest] = value
         else:
+            tp = hints.get(head, Any)
+            nested_config = dataclasses.is_dataclass(tp) and not dataclasses.is_dataclass(value)
+            check_type(value, tp, f"planner_config {prefix}{head}",
+                       f" (set its fields as {prefix}{head}.FIELD=VALUE)" if nested_config else "")
             changes[head] = value
     for head, sub in nested.items():
+        if head in changes:
+            raise ConfigError(f"planner_config sets both {prefix}{head} and fields of it ({sorted(sub)})")
         changes[head] = _replace_fields(getattr(config, head), sub, f"{prefix}{head}.")
     return dataclasses.replace(config, **changes)
 
@@ -209,19 +292,36 @@ def _name(index: int) -> str:
 
 
 def _write_json(path: Path, obj) -> None:
-    """Write JSON atomically: a temporary file in the same folder, then os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # one writer per file and process
-    try:
-        tmp.write_text(json.dumps(obj, indent=1))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write JSON atomically (crowdfm.io.write_json_atomic)."""
+    write_json_atomic(path, obj, indent=1)
 
 
 def _is_done(out: Path, index: int) -> bool:
+    """Both files of the episode exist (`_check_episode` has verified them when the run started)."""
     return (out / "traces" / f"{_name(index)}.npz").exists() and (out / "episodes" / f"{_name(index)}.json").exists()
+
+
+def _check_episode(out: Path, index: int) -> bool:
+    """Whether episode `index` is finished and intact: its results file parses as this episode's and its trace
+    loads. A damaged episode (killed mid-write by something other than this runner's atomic writes, a disk
+    error, an edit) gets one warning line and both its files are deleted, so that it runs again."""
+    trace_path, json_path = out / "traces" / f"{_name(index)}.npz", out / "episodes" / f"{_name(index)}.json"
+    if not (trace_path.exists() and json_path.exists()):
+        return False
+    try:
+        try:
+            row = json.loads(json_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise DataError(f"{json_path} is unreadable ({e})") from None
+        if not (isinstance(row, dict) and row.get("episode") == index and isinstance(row.get("outcome"), str)):
+            raise DataError(f"{json_path} does not hold the results of episode {index}")
+        Trace.load(trace_path)
+    except DataError as e:
+        print(f"crowdfm run: warning: {str(e).splitlines()[0]}; running episode {index} again", file=sys.stderr)
+        trace_path.unlink(missing_ok=True)
+        json_path.unlink(missing_ok=True)
+        return False
+    return True
 
 
 def run_episode(spec: RunSpec, out: str, index: int, render: bool) -> None:
@@ -250,10 +350,8 @@ def _worker_context():
     return context
 
 
-def _init_worker() -> None:
-    import torch
-
-    torch.set_num_threads(1)
+def _init_worker(threads: int = DEFAULT_TORCH_THREADS) -> None:
+    set_torch_threads(threads)
 
 
 def write_results(out: Path, header: dict, episodes: int) -> dict:
@@ -269,7 +367,13 @@ def _check_resume(out: Path, spec: RunSpec) -> None:
     config = json.loads(json.dumps(dataclasses.asdict(spec)))
     path = out / "run.json"
     if path.exists():
-        old = json.loads(path.read_text())
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise DataError(f"{path} is unreadable ({e}), so this run cannot be checked against it; delete it "
+                            "to resume with this configuration, or use another --out") from None
+        if not isinstance(old, dict):
+            raise DataError(f"{path} must hold a JSON object, got {type(old).__name__}; delete it or use another --out")
         for key, value in config.items():
             if old.get(key) != value:
                 raise ConfigError(f"{path} was written for {key}={old.get(key)!r}, this run has {key}={value!r}; "
@@ -309,6 +413,7 @@ def run(
     time_limit: float | None = None,
     planner_config: tuple[str, ...] = (),
     workers: int = 1,
+    torch_threads: int = DEFAULT_TORCH_THREADS,
     render: bool = False,
 ) -> int:
     """Run closed-loop episodes of one planner in one world and write results.json, traces and renders.
@@ -327,31 +432,37 @@ def run(
         planner_config: planner overrides KEY=VALUE: a constructor keyword (config=fast) or a field of the
             planner's config, dotted for nested ones (steer.turn_time=0.3); values are Python literals or strings.
         workers: parallel worker processes (each builds its own planner and world).
+        torch_threads: torch threads of each planning process (this one with --workers 1, else each worker).
         render: also write a GIF per episode and a PNG of all the run's paths.
     """
-    for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1)):
+    for name, value, low in (("episodes", episodes, 1), ("workers", workers, 1), ("seed", seed, 0)):
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
+    check_threads(torch_threads)
     spec = RunSpec(planner=planner, planner_config=parse_overrides(planner_config), scenario=scenario,
                    scenario_dir=scenario_dir, agents=agents, start=start, goal=goal, time_limit=time_limit, seed=seed)
     world = spec.build_world()  # fails early, in this process, on an unknown world or a bad start/goal
     world.reset(seed)
     spec.build_planner()
-    out_dir = Path(out)
+    out_dir = ensure_output_dir(out, "out")
     _check_resume(out_dir, spec)
+    for folder in (out_dir, out_dir / "traces", out_dir / "episodes", out_dir / "renders"):
+        remove_stale_temporaries(folder)  # left by writers that were killed mid-write
     header = {"planner": planner, "scenario": world.scenario.name, "agents": len(world.crowd.positions), "seed": seed}
 
     todo = [i for i in range(episodes)
-            if not _is_done(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
+            if not _check_episode(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
     with tqdm(total=episodes, initial=episodes - len(todo), desc=f"{planner} {header['scenario']}", unit="ep") as bar:
         if workers == 1 or len(todo) <= 1:
-            for i in todo:
-                run_episode(spec, str(out_dir), i, render)
-                write_results(out_dir, header, episodes)
-                bar.update()
+            with pinned_threads(torch_threads):
+                for i in todo:
+                    run_episode(spec, str(out_dir), i, render)
+                    write_results(out_dir, header, episodes)
+                    bar.update()
         else:
             context = _worker_context()
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=context, initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=context, initializer=_init_worker,
+                                     initargs=(torch_threads,)) as pool:
                 futures = [pool.submit(run_episode, spec, str(out_dir), i, render) for i in todo]
                 try:
                     for future in as_completed(futures):

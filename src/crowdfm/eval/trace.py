@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 from crowdfm.errors import DataError
+from crowdfm.io import atomic_write
 
 OUTCOMES = ("success", "collision_pedestrian", "collision_wall", "timeout")
 _PRIORITY = ("collision_pedestrian", "collision_wall", "success", "timeout")
@@ -133,19 +135,15 @@ class Trace:
         )
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the trace as a compressed .npz, atomically (temporary file, then os.replace)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write the trace as a compressed .npz, atomically (crowdfm.io.atomic_write: a kill mid-write leaves
+        only a temporary file, which the runner deletes on resume)."""
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # one writer per file and process
-        try:
-            with open(tmp, "wb") as fh:
+
+        def write(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:  # a file object: np.savez would append ".npz" to a name
                 np.savez_compressed(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return path
+
+        return atomic_write(path, write)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Trace":
@@ -153,7 +151,7 @@ class Trace:
         try:
             with np.load(path, allow_pickle=False) as data:
                 values = {name: data[name] for name in data.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        except (OSError, ValueError, EOFError, KeyError, zlib.error, zipfile.BadZipFile) as e:
             raise DataError(f"cannot read trace {path}: {e}") from e
         missing = [f.name for f in fields(cls) if f.name not in values]
         if missing:

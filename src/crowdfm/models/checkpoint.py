@@ -1,7 +1,8 @@
 """Flow-model checkpoints: a folder with `model.safetensors` (weights, normaliser statistics included),
 `config.json` (the `FlowModelConfig`) and, while training, `training_state.pt` (optimiser, schedule, EMA,
-step, RNG states) for resuming. Every file is written atomically (temporary file, then rename), so a
-kill mid-write leaves the previous version intact.
+step, RNG states) for resuming. Every file is written atomically (`crowdfm.io.atomic_write`), so a
+kill mid-write leaves the previous version intact. config.json also holds the SHA-256 of model.safetensors
+(`weights_sha256`), checked on load: flipped bytes raise a CheckpointError naming the file.
 
     save_model(model, "runs/flow")
     model = load_model("runs/flow")                       # builds the model from config.json
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, is_dataclass
+from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -24,6 +25,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from crowdfm.errors import CheckpointError, ConfigError
+from crowdfm.io import atomic_write, file_sha256
 from crowdfm.models.flow import FlowModel, FlowModelConfig
 
 WEIGHTS_FILE = "model.safetensors"
@@ -31,25 +33,32 @@ CONFIG_FILE = "config.json"
 STATE_FILE = "training_state.pt"
 FORMAT = "crowdfm.flow/1"
 """identifies the checkpoint kind and layout version inside config.json"""
+HASH_KEY = "weights_sha256"
+"""config.json entry: hex SHA-256 of model.safetensors, checked on load (older checkpoints have none)"""
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call write(tmp) for a temporary file beside `path`, then rename it onto `path`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+def save_weights(module: nn.Module, directory: str | os.PathLike, config: dict, format: str) -> Path:
+    """Write `module`'s tensors to `directory/model.safetensors` and `config` (a JSON-able dict, with the
+    weights' SHA-256 added as `HASH_KEY`) to `directory/config.json`, each atomically; the JSON text is made
+    first, so a `config` that is not JSON fails before any file is touched. Returns the directory."""
+    directory = Path(directory)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+    json.dumps(config)
+    digest = {}
+
+    def write(tmp: Path) -> None:
+        save_file(tensors, str(tmp), metadata={"format": format})
+        digest["sha256"] = file_sha256(tmp)
+
+    atomic_write(directory / WEIGHTS_FILE, write)
+    text = json.dumps({**config, HASH_KEY: digest["sha256"]}, indent=2) + "\n"
+    atomic_write(directory / CONFIG_FILE, lambda p: p.write_text(text))
+    return directory
 
 
 def save_model(model: FlowModel, directory: str | os.PathLike) -> Path:
     """Write `model.safetensors` and `config.json` into `directory`; returns the directory."""
-    directory = Path(directory)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-    config = {"format": FORMAT, "config": model.config.to_dict()}
-    atomic_write(directory / WEIGHTS_FILE, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT}))
-    atomic_write(directory / CONFIG_FILE, lambda p: p.write_text(json.dumps(config, indent=2) + "\n"))
-    return directory
+    return save_weights(model, directory, {"format": FORMAT, "config": model.config.to_dict()}, FORMAT)
 
 
 def read_checkpoint_json(directory: str | os.PathLike, format: str, kind: str = "") -> dict:
@@ -68,30 +77,66 @@ def read_checkpoint_json(directory: str | os.PathLike, format: str, kind: str = 
     return saved
 
 
+def build_config(saved: dict, build: Callable[[dict], Any], path: Path, kind: str = "model") -> Any:
+    """build(saved["config"]), with every way a hand-edited or foreign config.json can fail (no "config" key, a
+    section that is not an object, a field of the wrong type) as a CheckpointError naming the file."""
+    if "config" not in saved:
+        raise CheckpointError(f"{path}: no \"config\" entry (the {kind} configuration); keys: {sorted(saved)}")
+    section = saved["config"]
+    if not isinstance(section, dict):
+        raise CheckpointError(f"{path}: \"config\" must be a JSON object, got {type(section).__name__}")
+    try:
+        return build(section)
+    except (ConfigError, TypeError, ValueError, KeyError, AttributeError) as e:
+        raise CheckpointError(f"{path}: bad {kind} config: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+
+
+def _flow_config(section: dict) -> FlowModelConfig:
+    for name, value in section.items():  # nested sections (encoder, unet, ...) are objects in the file
+        if name in _NESTED and not isinstance(value, dict):
+            raise ConfigError(f"field {name!r} must be a JSON object, got {json.dumps(value)}")
+    return FlowModelConfig.from_dict(section)
+
+
+_NESTED = {f.name for f in fields(FlowModelConfig) if isinstance(f.default_factory, type) and is_dataclass(f.default_factory)}
+
+
 def load_config(directory: str | os.PathLike) -> FlowModelConfig:
     """The `FlowModelConfig` stored in `directory/config.json`."""
-    path = Path(directory) / CONFIG_FILE
-    saved = read_checkpoint_json(directory, FORMAT)
-    try:
-        return FlowModelConfig.from_dict(saved["config"])
-    except (ConfigError, TypeError) as e:
-        raise CheckpointError(f"{path}: bad model config: {e}") from None
+    return build_config(read_checkpoint_json(directory, FORMAT), _flow_config, Path(directory) / CONFIG_FILE)
 
 
 def load_model(directory: str | os.PathLike, expected: FlowModelConfig | None = None) -> FlowModel:
-    """Build the model from `directory` and load its weights (every tensor's name and shape checked).
-    With `expected`, the saved config must equal it field by field."""
-    config = load_config(directory)
+    """Build the model from `directory` and load its weights (every tensor's name and shape checked, and the
+    file's SHA-256 against config.json's when it has one). With `expected`, the saved config must equal it
+    field by field."""
+    saved = read_checkpoint_json(directory, FORMAT)
+    config = build_config(saved, _flow_config, Path(directory) / CONFIG_FILE)
     if expected is not None:
         check_config(expected, config)
     model = FlowModel(config)
-    load_weights(model, directory)
+    load_weights(model, directory, sha256=saved.get(HASH_KEY))
     return model
 
 
-def load_weights(module: nn.Module, directory: str | os.PathLike, kind: str = "") -> None:
-    """Load `directory/model.safetensors` into `module` (every tensor's name and shape checked by `load_state`);
-    `kind` ("scorer ", ...) only words the message."""
+def verify_weights(directory: str | os.PathLike, sha256: str | None) -> None:
+    """CheckpointError naming the file when `directory/model.safetensors` does not hash to `sha256` (None:
+    nothing to check)."""
+    if sha256 is None:
+        return
+    path = Path(directory) / WEIGHTS_FILE
+    if not path.is_file():
+        return  # load_weights words this one
+    actual = file_sha256(path)
+    if actual != sha256:
+        raise CheckpointError(f"{path} is corrupted or was replaced: its sha256 {actual[:16]}... does not match "
+                              f"{HASH_KEY} {str(sha256)[:16]}... in {Path(directory) / CONFIG_FILE}")
+
+
+def load_weights(module: nn.Module, directory: str | os.PathLike, kind: str = "", sha256: str | None = None) -> None:
+    """Load `directory/model.safetensors` into `module`: every tensor's name and shape checked (`check_state`),
+    then the file against `sha256` when given (a file of the right layout whose bytes changed), before anything
+    is loaded; `kind` ("scorer ", ...) only words the message."""
     path = Path(directory) / WEIGHTS_FILE
     try:
         tensors = load_file(str(path))
@@ -99,7 +144,9 @@ def load_weights(module: nn.Module, directory: str | os.PathLike, kind: str = ""
         raise CheckpointError(f"no {WEIGHTS_FILE} in {kind}checkpoint folder {Path(directory)}") from None
     except SafetensorError as e:
         raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
-    load_state(module, tensors, source=str(path))
+    check_state(module, tensors, source=str(path))
+    verify_weights(directory, sha256)
+    module.load_state_dict(tensors)
 
 
 def check_config(expected: Any, saved: Any, prefix: str = "") -> None:
@@ -119,6 +166,12 @@ def _plain(value: Any) -> Any:
 
 def load_state(module: nn.Module, tensors: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
     """Load `tensors` into `module` after checking that names and shapes match exactly."""
+    check_state(module, tensors, source)
+    module.load_state_dict(tensors)
+
+
+def check_state(module: nn.Module, tensors: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """CheckpointError naming the first tensor of `tensors` whose name or shape does not match `module`'s."""
     own = module.state_dict()
     missing = sorted(set(own) - set(tensors))
     unexpected = sorted(set(tensors) - set(own))
@@ -129,7 +182,6 @@ def load_state(module: nn.Module, tensors: dict[str, torch.Tensor], source: str 
     for name, value in own.items():
         if tuple(tensors[name].shape) != tuple(value.shape):
             raise CheckpointError(f"{source}: tensor {name} has shape {tuple(tensors[name].shape)}, the model expects {tuple(value.shape)}")
-    module.load_state_dict(tensors)
 
 
 def save_training_state(directory: str | os.PathLike, state: dict) -> None:

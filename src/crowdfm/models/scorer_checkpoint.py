@@ -1,5 +1,5 @@
 """Scorer checkpoints: a folder with `model.safetensors` (weights, normaliser statistics included) and
-`config.json` (the `ScorerConfig`, plus free-form provenance such as the flow checkpoint and the scenes it
+`config.json` (the `ScorerConfig`, the weights' SHA-256, plus free-form provenance such as the flow checkpoint and the scenes it
 was trained on). Files are written atomically, and loading checks the config field by field and every
 tensor's name and shape, with the helpers of `crowdfm.models.checkpoint` (the flow model's checkpoints).
 
@@ -14,21 +14,18 @@ passed by mistake is refused by its `format`.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict
 from pathlib import Path
 
-from safetensors.torch import save_file
-
-from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.models.checkpoint import (
     CONFIG_FILE,
-    WEIGHTS_FILE,
-    atomic_write,
+    HASH_KEY,
+    build_config,
     check_config,
     load_weights,
     read_checkpoint_json,
+    save_weights,
 )
 from crowdfm.models.scorer import Scorer, ScorerConfig
 
@@ -38,13 +35,8 @@ FORMAT = "crowdfm.scorer/1"
 
 def save_scorer(scorer: Scorer, directory: str | os.PathLike, meta: dict | None = None) -> Path:
     """Write `model.safetensors` and `config.json` (config and the JSON-serialisable `meta`) into `directory`."""
-    directory = Path(directory)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in scorer.state_dict().items()}
     config = {"format": FORMAT, "config": asdict(scorer.config), "meta": meta or {}}
-    text = json.dumps(config, indent=2) + "\n"  # fails here, before any file is touched, if meta is not JSON
-    atomic_write(directory / WEIGHTS_FILE, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT}))
-    atomic_write(directory / CONFIG_FILE, lambda p: p.write_text(text))
-    return directory
+    return save_weights(scorer, directory, config, FORMAT)  # fails before any file is touched if meta is not JSON
 
 
 def _read(directory: str | os.PathLike) -> dict:
@@ -54,11 +46,8 @@ def _read(directory: str | os.PathLike) -> dict:
 
 def load_scorer_config(directory: str | os.PathLike) -> ScorerConfig:
     """The `ScorerConfig` stored in `directory/config.json`."""
-    saved = _read(directory)
-    try:
-        return ScorerConfig(**saved["config"])
-    except (ConfigError, TypeError, KeyError) as e:
-        raise CheckpointError(f"{Path(directory) / CONFIG_FILE}: bad scorer config: {e}") from None
+    return build_config(_read(directory), lambda section: ScorerConfig(**section), Path(directory) / CONFIG_FILE,
+                        "scorer")
 
 
 def load_scorer_meta(directory: str | os.PathLike) -> dict:
@@ -69,9 +58,10 @@ def load_scorer_meta(directory: str | os.PathLike) -> dict:
 def load_scorer(directory: str | os.PathLike, expected: ScorerConfig | None = None) -> Scorer:
     """Build the scorer from `directory` and load its weights (in eval mode). With `expected`, the saved
     config must equal it field by field."""
-    config = load_scorer_config(directory)
+    saved = _read(directory)
+    config = build_config(saved, lambda section: ScorerConfig(**section), Path(directory) / CONFIG_FILE, "scorer")
     if expected is not None:
         check_config(expected, config)
     scorer = Scorer(config)
-    load_weights(scorer, directory, kind="scorer ")
+    load_weights(scorer, directory, kind="scorer ", sha256=saved.get(HASH_KEY))
     return scorer.eval()

@@ -29,7 +29,8 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from crowdfm.errors import CheckpointError, ConfigError, DataError
-from crowdfm.models.checkpoint import atomic_write, check_config, load_training_state, save_model, save_training_state
+from crowdfm.io import atomic_write
+from crowdfm.models.checkpoint import check_config, load_training_state, save_model, save_training_state
 from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss
 from crowdfm.models.inputs import INPUT_KEYS, inputs_from_dict
 

@@ -57,7 +57,8 @@ from tqdm import tqdm
 
 from crowdfm.data.human import HumanConfig, human_samples, scene_name
 from crowdfm.errors import CheckpointError, ConfigError, DataError
-from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, atomic_write, check_config, load_model
+from crowdfm.io import atomic_write, file_sha256
+from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, check_config, load_model
 from crowdfm.models.checkpoint import load_training_state, save_training_state
 from crowdfm.models.flow import CollisionGuidance, FlowModel, GuidanceConfig, sample
 from crowdfm.models.inputs import inputs_from_dict, observation_batch
@@ -215,7 +216,7 @@ def load_flow(flow: str | None) -> tuple[FlowModel, str]:
 def _cache_key(path: Path, fingerprint: str, config: CandidateConfig) -> str:
     human = {f.name: getattr(HUMAN, f.name) for f in fields(HUMAN) if f.name != "basis"}
     basis = {"order": HUMAN.basis.order, "horizon": HUMAN.basis.horizon, "num_samples": HUMAN.basis.num_samples}
-    spec = {"version": CACHE_VERSION, "flow": fingerprint, "file": hashlib.sha256(path.read_bytes()).hexdigest(),
+    spec = {"version": CACHE_VERSION, "flow": fingerprint, "file": file_sha256(path),
             "candidates": asdict(config), "human": human, "basis": basis}
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
