@@ -1,6 +1,7 @@
 """The episode runner: a small real run writes everything, resumes, recomputes, parallelises and renders."""
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -146,3 +147,114 @@ def test_cli_parses_the_run_command(tmp_path, capsys):
     assert "goal" in capsys.readouterr().out.splitlines()[-1]
     assert json.loads((out / "run.json").read_text())["start"] == [1.0, 1.5]
     assert main(["run", "--planner", "goal", "--scenario", "nowhere", "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("damage", ["truncated_trace", "truncated_episode_json", "other_episode_json"])
+def test_resume_runs_a_damaged_episode_again_with_one_warning(small_run, tmp_path, capsys, damage):
+    out = tmp_path / damage
+    shutil.copytree(small_run, out)
+    trace, row = out / "traces" / "episode_0001.npz", out / "episodes" / "episode_0001.json"
+    kept = (out / "traces" / "episode_0000.npz").stat().st_mtime_ns
+    if damage == "truncated_trace":
+        trace.write_bytes(trace.read_bytes()[: trace.stat().st_size // 2])
+        culprit = trace
+    elif damage == "truncated_episode_json":
+        row.write_text(row.read_text()[:20])
+        culprit = row
+    else:
+        row.write_text((out / "episodes" / "episode_0000.json").read_text())  # episode 0's results
+        culprit = row
+    capsys.readouterr()
+    assert run(out=str(out), **SMALL) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warnings) == 1 and str(culprit) in warnings[0] and "running episode 1 again" in warnings[0], warnings
+    assert (out / "traces" / "episode_0000.npz").stat().st_mtime_ns == kept  # the intact episode is not rerun
+    Trace.load(trace)
+    before = json.loads((small_run / "results.json").read_text())
+    after = json.loads((out / "results.json").read_text())
+    for e in before["episodes"] + after["episodes"]:
+        e.pop("plan_ms_median")
+    assert after == before
+
+
+def test_resume_deletes_temporaries_of_dead_writers_only(small_run, tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "stale"
+    shutil.copytree(small_run, out)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    stale = out / "traces" / f".episode_0001.npz.{dead_pid}.tmp"
+    stale.write_bytes(b"\0" * 1000)  # what a SIGKILL during Trace.save leaves
+    old_style = out / "episodes" / ".episode_0001.json.tmp"  # no writer id: stale
+    old_style.write_text("{")
+    live = out / "traces" / f".episode_0005.npz.{os.getppid()}.tmp"  # a running process's write in progress
+    live.write_bytes(b"\0")
+    assert run(out=str(out), **SMALL) == 0
+    assert not stale.exists() and not old_style.exists()
+    assert live.exists()
+
+
+def test_planning_runs_at_torch_threads_in_process_and_restores(small_run, tmp_path, monkeypatch):
+    import torch
+
+    from crowdfm.eval import runner
+
+    seen = []
+    original = runner.simulate_episode
+
+    def probe(world, planner, seed):
+        seen.append(torch.get_num_threads())
+        return original(world, planner, seed)
+
+    monkeypatch.setattr(runner, "simulate_episode", probe)
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert run(out=str(tmp_path / "t1"), **{**SMALL, "episodes": 1, "time_limit": 1.0}) == 0
+        assert seen == [1] and torch.get_num_threads() == 2  # default 1 while planning, restored after
+        assert run(out=str(tmp_path / "t2"), torch_threads=2, **{**SMALL, "episodes": 1, "time_limit": 1.0}) == 0
+        assert seen == [1, 2]
+    finally:
+        torch.set_num_threads(previous)
+    with pytest.raises(ConfigError, match="torch_threads"):
+        run(out=str(tmp_path / "t3"), torch_threads=0, **SMALL)
+
+
+@pytest.mark.parametrize("planner, overrides, error", [
+    ("dwa", {"num_v": True}, "num_v must be int, got True"),  # a bool is not an int
+    ("dwa", {"num_v": 2.0}, "num_v must be int, got 2.0"),
+    ("dwa", {"robot.v_max": "fast"}, "robot.v_max must be float"),
+    ("dwa", {"robot": 5}, "robot must be RobotConfig"),
+    ("dwa", {"config": "fast"}, "config must be DWAConfig or None"),
+    ("dwa", {"robot": {"v_max": 1}}, "robot must be RobotConfig"),
+    ("goal", {"basis": 3}, "basis must be BernsteinBasis"),
+    ("cem", {"config": 1}, "config must be CEMConfig or str"),
+    ("cem", {"warm_start": 1}, "warm_start must be bool, got 1"),
+    ("cem", {"projection.iterations": None}, "projection.iterations must be int, got None"),
+])
+def test_planner_config_values_are_checked_against_annotations(planner, overrides, error):
+    with pytest.raises(ConfigError, match=error.replace("(", r"\(")):
+        build_planner(planner, overrides)
+
+
+def test_planner_config_accepts_ints_for_floats_and_none_for_optionals():
+    assert build_planner("dwa", {"sim_time": 2, "robot.v_max": 1}).config.sim_time == 2
+    assert build_planner("dwa", {"config": None}).config.num_v == build_planner("dwa", {}).config.num_v
+    assert build_planner("cem", {"config": "fast", "warm_start": False}).config.warm_start is False
+
+
+def test_check_type_covers_literals_tuples_and_unions():
+    from typing import Literal, Optional
+
+    from crowdfm.eval.runner import check_type
+
+    check_type("a", Literal["a", "b"], "x")
+    check_type((1, 2.5), tuple[float, float], "x")
+    check_type((1, 2, 3), tuple[int, ...], "x")
+    check_type(None, Optional[int], "x")
+    for value, tp in (("c", Literal["a", "b"]), (True, Literal[1]), ((1,), tuple[float, float]), ((1, "a"), tuple[int, ...]),
+                      (1.5, Optional[int]), ([1], str)):
+        with pytest.raises(ConfigError, match="x must be"):
+            check_type(value, tp, "x")

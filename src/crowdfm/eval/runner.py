@@ -97,7 +97,11 @@ def build_planner(name: str, overrides: dict) -> Planner:
     fields_ = {k: v for k, v in overrides.items() if k not in takes}
     hints = _hints(factory.__init__ if isinstance(factory, type) else factory)
     for key, value in direct.items():
-        check_type(value, hints.get(key, Any), f"planner_config {key}",
+        # an unannotated parameter (SteeringPlanner's config=None, basis=None): the type of what the planner
+        # built by default holds under that name, or None
+        held = getattr(planner, key, None)
+        tp = hints.get(key, Any if held is None else typing.Optional[type(held)])
+        check_type(value, tp, f"planner_config {key}",
                    " (set the fields of the planner's config as FIELD=VALUE)" if key == "config" else "")
     if direct:
         planner = make_planner(name, **direct)
