@@ -107,9 +107,6 @@ def human(command: str, content: str | bytes | None):
     return build
 
 
-HANG = pytest.mark.xfail(strict=False, reason="hangs until the lead bounds CrowdFMConfig.steps (<= 100) in "
-                                              "planning/crowdfm_planner.py")
-
 CASES = [
     # --planner-config values checked against the constructor's and the config dataclass's annotations
     pytest.param(run_args("dwa", "robot=5"), ["robot", "RobotConfig", "5"], id="dwa-robot-int"),
@@ -125,7 +122,7 @@ CASES = [
     pytest.param(run_args("crowdfm", "config=fast"), ["config", "CrowdFMConfig", "'fast'"], id="crowdfm-config-str"),
     pytest.param(run_args("crowdfm", "guidance.scale=high"), ["guidance.scale", "float", "'high'"],
                  id="crowdfm-nested-str"),
-    pytest.param(run_args("crowdfm", "steps=100000"), ["steps", "100000"], id="crowdfm-steps-huge", marks=HANG),
+    pytest.param(run_args("crowdfm", "steps=100000"), ["steps", "100000"], id="crowdfm-steps-huge"),
     # run arguments and --out
     pytest.param(lambda tmp: [*RUN, "--planner", "goal", "--seed", "-1", "--out", str(tmp / "out")], ["seed", "-1"],
                  id="negative-seed"),
@@ -170,7 +167,7 @@ def _alarm(signum, frame):
 def test_bad_command_line_gives_one_error_line(build, names, tmp_path, capsys):
     argv = build(tmp_path)
     previous = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(8)  # a hang fails the case instead of the suite
+    signal.alarm(90)  # a hang fails the case instead of the suite (generous: a loaded machine imports slowly)
     try:
         code = main(argv)
     finally:

@@ -38,7 +38,7 @@ from crowdfm.errors import ConfigError, DataError
 from crowdfm.eval.metrics import episode_metrics, summarize
 from crowdfm.eval.trace import Trace
 from crowdfm.io import ensure_output_dir, remove_stale_temporaries, write_json_atomic
-from crowdfm.planning.base import _REGISTRY, Plan, Planner, make_planner
+from crowdfm.planning.base import Plan, Planner, make_planner, planner_factory
 from crowdfm.planning.controller import Controller, ControllerConfig
 from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads, set_torch_threads
 from crowdfm.threads import torch_threads as pinned_threads
@@ -90,7 +90,7 @@ def build_planner(name: str, overrides: dict) -> Planner:
     (steer.turn_time=0.3), replaced before the planner is built again. Every value is checked against the
     constructor parameter's or the field's type annotation first (`check_type`): ConfigError naming the key."""
     planner = make_planner(name)
-    factory = _REGISTRY[name]  # the class, or the function make_planner calls (crowdfm's variants)
+    factory = planner_factory(name)  # the class, or the function make_planner calls (crowdfm's variants)
     takes = {k for k, p in inspect.signature(factory).parameters.items()
              if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
     direct = {k: v for k, v in overrides.items() if k in takes}

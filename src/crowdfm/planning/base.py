@@ -86,13 +86,18 @@ def available_planners() -> list[str]:
     return sorted(names)
 
 
-def make_planner(name: str, **kwargs) -> Planner:
-    """Build a registered planner by name; unknown names raise ConfigError listing the known ones."""
+def planner_factory(name: str) -> Callable[..., Planner]:
+    """The class or function that `make_planner(name, ...)` calls (its signature says which keywords it takes)."""
     if name not in _REGISTRY and name in _LAZY and importlib.util.find_spec(_LAZY[name]) is not None:
         importlib.import_module(_LAZY[name])
     if name not in _REGISTRY:
         raise ConfigError(f"unknown planner {name!r}; known planners: {', '.join(available_planners())}")
-    return _REGISTRY[name](**kwargs)
+    return _REGISTRY[name]
+
+
+def make_planner(name: str, **kwargs) -> Planner:
+    """Build a registered planner by name; unknown names raise ConfigError listing the known ones."""
+    return planner_factory(name)(**kwargs)
 
 
 def planners_command() -> None:
