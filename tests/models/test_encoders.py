@@ -81,17 +81,82 @@ def test_context_encoder_shapes(velocity_token):
 
 
 def test_empty_sets_give_finite_outputs_and_gradients():
+    """Rows without points or pedestrians are finite, and the learned empty tokens get a real gradient.
+
+    The loss is a fixed random projection of the outputs: `pooled.sum()` would not do, since the pooled output ends
+    in a LayerNorm whose features sum to a constant, so its gradient is exactly zero in exact arithmetic. The
+    gradient reaching each empty token is checked against a central finite difference in float64."""
     torch.manual_seed(0)
-    enc = ContextEncoder(SMALL)
+    enc = ContextEncoder(SMALL).double()
     batch = observation_batch([random_observation(np.random.default_rng(0), 0, 0), random_observation(np.random.default_rng(1), 4, 2)])
+    batch = {k: v.double() if v.is_floating_point() else v for k, v in batch.items()}
     tokens, pooled = enc(batch)
     assert torch.isfinite(tokens).all() and torch.isfinite(pooled).all()
-    pooled.sum().backward()
+    gen = torch.Generator().manual_seed(1)
+    w_tokens = torch.randn(tokens.shape, generator=gen, dtype=torch.float64)
+    w_pooled = torch.randn(pooled.shape, generator=gen, dtype=torch.float64)
+
+    def loss() -> torch.Tensor:
+        t, p = enc(batch)
+        return (t * w_tokens).sum() + (p * w_pooled).sum()
+
+    loss().backward()
     assert all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
-    assert enc.static.empty.grad is not None and enc.static.empty.grad.abs().sum() > 0  # the empty token is learned
+    for empty in (enc.static.empty, enc.dynamic.empty):  # the empty tokens are learned
+        grad = empty.grad.clone()
+        direction = torch.randn(empty.shape, generator=gen, dtype=torch.float64)
+        h = 1e-5
+        with torch.no_grad():
+            empty += h * direction
+            up = loss()
+            empty -= 2 * h * direction
+            down = loss()
+            empty += h * direction
+        numeric = float(up - down) / (2 * h)
+        assert abs(numeric) > 1e-3  # the loss really depends on the empty token
+        assert float(grad @ direction) == pytest.approx(numeric, rel=1e-4)
     enc.eval()  # the inference fast path must agree
     with torch.no_grad():
         assert torch.isfinite(enc(batch)[0]).all()
+
+
+def zero_size(obs: Observation, points: bool, peds: bool) -> Observation:
+    """`obs` with its point set and/or pedestrian set replaced by one with zero slots."""
+    d = obs.as_dict()
+    if points:
+        d.update(points=np.zeros((0, 2)), points_mask=np.zeros(0, bool))
+    if peds:
+        d.update(peds=np.zeros((0, 4)), peds_mask=np.zeros(0, bool))
+    return Observation.from_dict(d)
+
+
+@pytest.mark.parametrize("points, peds", [(True, False), (False, True), (True, True)])
+def test_zero_size_sets_encode_exactly_like_fully_masked_ones(points, peds):
+    """N = 0 points or M = 0 pedestrians: the same context, bit for bit, as the same scene with every slot masked."""
+    torch.manual_seed(0)
+    enc = ContextEncoder(SMALL).eval()
+    rng = np.random.default_rng(3)
+    masked = random_observation(rng, 0 if points else 6, 0 if peds else 3)
+    pad = ~masked.points_mask
+    masked.points[pad] = rng.normal(size=(int(pad.sum()), 2)) * 9  # junk in the padded slots changes nothing either
+    empty = zero_size(masked, points, peds)
+    with torch.no_grad():
+        a_tokens, a_pooled = enc(observation_batch([masked]))
+        b_tokens, b_pooled = enc(observation_batch([empty]))
+    assert torch.equal(a_tokens, b_tokens) and torch.equal(a_pooled, b_pooled)
+    # and with autograd: the empty tokens still get a gradient through the zero-size set
+    enc.train()
+    tokens, _ = enc(observation_batch([empty]))
+    (tokens * torch.randn(tokens.shape, generator=torch.Generator().manual_seed(0))).sum().backward()
+    for used, empty_token in ((points, enc.static.empty), (peds, enc.dynamic.empty)):
+        if used:
+            assert empty_token.grad is not None and empty_token.grad.abs().max() > 1e-4
+
+
+def test_masked_max_of_zero_slots_is_empty():
+    empty = torch.tensor([7.0, 8.0, 9.0])
+    out = masked_max(torch.zeros(2, 0, 3), torch.zeros(2, 0, dtype=torch.bool), empty)
+    assert out.shape == (2, 3) and torch.equal(out, empty.expand(2, 3))
 
 
 def test_masked_max_matches_loop():

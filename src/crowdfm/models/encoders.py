@@ -7,7 +7,8 @@
     ego     : [velocity, acceleration] (B, 4) -> MLP -> (B, D)     (optional: `use_velocity_token`)
     fusion  : the T tokens -> Transformer (8 heads, 3 layers) -> tokens (B, T, D), pooled = mean (B, D)
 
-An empty set (no points, no pedestrians) pools to a learned "empty" vector, never to -inf or NaN.
+An empty set (no points, no pedestrians) pools to a learned "empty" vector, never to -inf or NaN. A
+zero-size set (N = 0 or M = 0 slots) is the same as a fully masked one: it gives exactly the same output.
 The inputs are expected normalised (`crowdfm.models.normalizer`); `FlowModel.encode` does that.
 """
 
@@ -76,9 +77,20 @@ def mlp(sizes: list[int]) -> nn.Sequential:
 
 
 def masked_max(features: torch.Tensor, mask: torch.Tensor, empty: torch.Tensor) -> torch.Tensor:
-    """Max over the real entries: features (B, n, C), mask (B, n) -> (B, C); rows with no real entry get `empty` (C,)."""
+    """Max over the real entries: features (B, n, C), mask (B, n) -> (B, C); rows with no real entry get `empty` (C,).
+    n = 0 (no slots at all) gives `empty` for every row."""
+    if features.shape[1] == 0:
+        return empty.to(features.dtype).expand(features.shape[0], empty.shape[-1])
     pooled = features.masked_fill(~mask[..., None], float("-inf")).amax(dim=1)  # (B, C)
     return torch.where(mask.any(dim=1, keepdim=True), pooled, empty)
+
+
+def pad_empty_set(values: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A set with zero slots, values (B, 0, w) and mask (B, 0), as one padded slot (zeros, mask False), so that it
+    runs through exactly the code of a fully masked set; any other set is returned unchanged."""
+    if values.shape[1] > 0:
+        return values, mask
+    return values.new_zeros((values.shape[0], 1, values.shape[2])), mask.new_zeros((mask.shape[0], 1))
 
 
 def transformer(d_model: int, heads: int, layers: int, ff_mult: int, dropout: float) -> nn.TransformerEncoder:
@@ -101,6 +113,7 @@ class PointCloudEncoder(nn.Module):
         self.head = mlp([config.point_hidden, config.d_model, config.d_model])
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        points, mask = pad_empty_set(points, mask)  # N = 0: the same as N fully masked slots
         features = self.point_features(points.transpose(1, 2)).transpose(1, 2)  # (B, N, H)
         return self.head(masked_max(features, mask, self.empty))
 
@@ -122,7 +135,8 @@ class DynamicObstacleEncoder(nn.Module):
         num = peds.shape[1]
         if num > self.max_peds:
             raise ConfigError(f"peds has {num} slots but the encoder was built for max_peds={self.max_peds}")
-        tokens = self.embed(peds) + self.slot.weight[:num]  # (B, M, D)
+        peds, mask = pad_empty_set(peds, mask)  # M = 0: the same as M fully masked slots
+        tokens = self.embed(peds) + self.slot.weight[: peds.shape[1]]  # (B, M, D)
         # A row with no pedestrian would attend to nothing (NaN): let it attend to slot 0; its pooled
         # value is replaced by `empty` anyway.
         attend = mask.clone()
