@@ -25,6 +25,31 @@ MIRROR_SIGNS = {
 """per field, the factor over its last axis that reflects it across the ego x axis (masks are unchanged)"""
 
 
+def _short(value) -> str:
+    """A short one-line rendering of a bad field value for an error message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _as_field(name: str, value) -> np.ndarray:
+    """`value` as the field's array: float32 for the numeric fields, bool for the masks. Anything that is not an
+    array of real numbers (strings, objects, complex numbers, ragged lists), or a mask with values other than 0 and 1,
+    raises CrowdFMError naming the field and the value. Floats beyond float32's range become +-inf (and are then
+    treated as any non-finite value: masked in the point and track sets, an error in the robot's state)."""
+    try:
+        arr = np.asarray(value)
+    except Exception:  # ragged nested sequences, objects numpy cannot take in
+        raise CrowdFMError(f"observation field {name} must be an array of numbers, got {_short(value)}") from None
+    if arr.dtype.kind not in "biuf":
+        raise CrowdFMError(f"observation field {name} must hold real numbers, got dtype {arr.dtype}: {_short(value)}")
+    if name.endswith("_mask"):
+        if arr.dtype.kind != "b" and not np.all((arr == 0) | (arr == 1)):
+            raise CrowdFMError(f"observation field {name} must hold booleans (or 0/1), got {_short(value)}")
+        return arr.astype(bool)
+    with np.errstate(over="ignore"):
+        return arr.astype(np.float32)
+
+
 @dataclass
 class Observation:
     points: np.ndarray
@@ -48,8 +73,7 @@ class Observation:
 
     def __post_init__(self):
         for f in fields(self):
-            v = np.asarray(getattr(self, f.name))
-            setattr(self, f.name, v.astype(bool) if f.name.endswith("_mask") else v.astype(np.float32))
+            setattr(self, f.name, _as_field(f.name, getattr(self, f.name)))
         if self.points.ndim != 2 or self.points.shape[1] != 2:
             raise CrowdFMError(f"points must have shape (N, 2), got {self.points.shape}")
         if self.points_mask.shape != self.points.shape[:1]:
