@@ -255,14 +255,7 @@ def test_zero_size_set_plans_like_a_fully_masked_one_beside_real_obstacles(name,
         np.testing.assert_allclose(b.coeffs, a.coeffs, atol=1e-4)
 
 
-TRACK_LIMIT_XFAIL = pytest.mark.xfail(
-    raises=CrowdFMError, strict=True,
-    reason="the flow encoder has max_peds=10 slots and the flow planners pass every track slot to it "
-           "(ConfigError); planning/crowdfm_planner.py (the lead's) must keep the nearest max_peds tracks for the "
-           "model inputs, as planning/obstacles.nearest_rows does, and give all of them to guidance and costs")
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=TRACK_LIMIT_XFAIL) if n in FLOW else n for n in PLANNERS])
+@pytest.mark.parametrize("name", PLANNERS)
 def test_more_track_slots_than_the_flow_encoder_has_are_valid(name):
     """An observation may carry any number of track slots; with more than the encoder's 10, still a finite plan."""
     obs = Observation.empty(num_peds=NUM_PEDS + 5, velocity=(0.5, 0.0))

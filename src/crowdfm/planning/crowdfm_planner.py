@@ -37,7 +37,7 @@ from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
-from crowdfm.planning.obstacles import build_obstacles
+from crowdfm.planning.obstacles import build_obstacles, nearest_rows
 from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
 from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, free_first
 from crowdfm.robot import RobotSpec
@@ -139,6 +139,15 @@ class CrowdFMPlanner:
     def reset(self) -> None:
         self.generator.manual_seed(self.config.seed)
 
+    def _model_view(self, obs: Observation) -> Observation:
+        """What the networks see of `obs`: at most the encoder's `max_peds` tracks (the nearest). Guidance,
+        projection and costs still see every track."""
+        max_peds = self.model.config.encoder.max_peds
+        if len(obs.peds) <= max_peds:
+            return obs
+        peds, peds_mask = nearest_rows(obs.peds, obs.peds_mask, max_peds)
+        return replace(obs, peds=peds, peds_mask=peds_mask)
+
     @torch.inference_mode()  # no autograd bookkeeping at all: ~7% off the U-Net's forward on a CPU
     def candidates(self, obs: Observation, generator: torch.Generator | None = None,
                    timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
@@ -147,7 +156,7 @@ class CrowdFMPlanner:
         planner's own; `timings` (ms per stage) is filled in when given."""
         cfg, timings = self.config, {} if timings is None else timings
         t0 = time.perf_counter()
-        inputs = observation_batch([obs])
+        inputs = observation_batch([self._model_view(obs)])
         context = self.model.encode(inputs)
         timings["encode"] = _ms(t0)
 
