@@ -109,7 +109,7 @@ def human(command: str, content: str | bytes | None):
 
 CASES = [
     # --planner-config values checked against the constructor's and the config dataclass's annotations
-    pytest.param(run_args("dwa", "robot=5"), ["robot", "RobotConfig", "5"], id="dwa-robot-int"),
+    pytest.param(run_args("dwa", "robot=5"), ["robot", "RobotSpec", "5"], id="dwa-robot-int"),
     pytest.param(run_args("dwa", "config=fast"), ["config", "'fast'"], id="dwa-config-preset-string"),
     pytest.param(run_args("dwa", "config=1"), ["config", "DWAConfig", "1"], id="dwa-config-int"),
     pytest.param(run_args("dwa", "basis=1"), ["basis", "BernsteinBasis"], id="dwa-basis-int"),

@@ -8,12 +8,13 @@ from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, make_planner
 from crowdfm.errors import ConfigError
 from crowdfm.planning.controller import Controller
-from crowdfm.sim.robot import Robot, RobotConfig
+from crowdfm.robot import RobotSpec
+from crowdfm.sim.robot import Robot
 from crowdfm.trajectory import DEFAULT_BASIS
 
 
 def test_unicycle_arc_closed_form():
-    r = Robot(RobotConfig(a_max=100, alpha_max=100))
+    r = Robot(RobotSpec(a_max=100, alpha_max=100))
     r.step(1.0, 0.5, 1.0)  # arc of radius 2 through angle 0.5
     np.testing.assert_allclose(r.pose, [2 * np.sin(0.5), 2 * (1 - np.cos(0.5)), 0.5], atol=1e-12)
 
@@ -21,7 +22,7 @@ def test_unicycle_arc_closed_form():
 @given(st.floats(-5, 5), st.floats(-5, 5))
 @settings(max_examples=50, deadline=None)
 def test_limits_respected(v, w):
-    cfg = RobotConfig()
+    cfg = RobotSpec()
     r = Robot(cfg)
     r.step(v, w, 0.1)
     assert 0 <= r.v <= cfg.a_max * 0.1 + 1e-12

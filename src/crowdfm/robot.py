@@ -41,5 +41,5 @@ class RobotSpec:
 
     @property
     def v_min(self) -> float:
-        """The lowest signed speed the robot can drive, m/s (-v_reverse)."""
-        return -float(self.v_reverse)
+        """The lowest signed speed the robot can drive, m/s (-v_reverse; exactly 0.0 without reversing)."""
+        return -float(self.v_reverse) if self.v_reverse else 0.0

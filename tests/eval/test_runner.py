@@ -226,9 +226,9 @@ def test_planning_runs_at_torch_threads_in_process_and_restores(small_run, tmp_p
     ("dwa", {"num_v": True}, "num_v must be int, got True"),  # a bool is not an int
     ("dwa", {"num_v": 2.0}, "num_v must be int, got 2.0"),
     ("dwa", {"robot.v_max": "fast"}, "robot.v_max must be float"),
-    ("dwa", {"robot": 5}, "robot must be RobotConfig"),
+    ("dwa", {"robot": 5}, "robot must be RobotSpec"),
     ("dwa", {"config": "fast"}, "config must be DWAConfig or None"),
-    ("dwa", {"robot": {"v_max": 1}}, "robot must be RobotConfig"),
+    ("dwa", {"robot": {"v_max": 1}}, "robot must be RobotSpec"),
     ("goal", {"basis": 3}, "basis must be BernsteinBasis"),
     ("cem", {"config": 1}, "config must be CEMConfig or str"),
     ("cem", {"warm_start": 1}, "warm_start must be bool, got 1"),

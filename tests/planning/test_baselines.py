@@ -14,12 +14,13 @@ from crowdfm.planning.baselines.dwa import DWAConfig, distance_to_peds, distance
 from crowdfm.planning.baselines.orca import ORCAConfig, linear_program2, linear_program3, orca_halfplanes
 from crowdfm.planning.baselines.sfm import SFMConfig, ellipse
 from crowdfm.planning.controller import Controller
-from crowdfm.sim.robot import Robot, RobotConfig
+from crowdfm.robot import RobotSpec
+from crowdfm.sim.robot import Robot
 from crowdfm.trajectory import DEFAULT_BASIS
 
 PLANNERS = ["goal", "dwa", "sfm", "orca"]
 AVOIDERS = ["dwa", "sfm", "orca"]
-ROBOT = RobotConfig()
+ROBOT = RobotSpec()
 
 
 def make_obs(points=(), peds=(), subgoal=(3.0, 0.0), v=0.0) -> Observation:
@@ -118,7 +119,7 @@ def test_orca_unsafe_inside_an_obstacle():
 def test_arc_poses_match_robot_integration(v, w):
     times = np.arange(1, 21) * 0.1
     positions, headings = arc_poses(np.array([v]), np.array([w]), times)
-    robot = Robot(RobotConfig(a_max=1e9, alpha_max=1e9))
+    robot = Robot(RobotSpec(a_max=1e9, alpha_max=1e9))
     for k in range(len(times)):
         robot.step(v, w, 0.1)
         np.testing.assert_allclose(positions[0, k], robot.pose[:2], atol=1e-9)

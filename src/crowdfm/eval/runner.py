@@ -39,7 +39,7 @@ from crowdfm.eval.metrics import episode_metrics, summarize
 from crowdfm.eval.trace import Trace
 from crowdfm.io import ensure_output_dir, remove_stale_temporaries, write_json_atomic
 from crowdfm.planning.base import Plan, Planner, make_planner, planner_factory
-from crowdfm.planning.controller import Controller, ControllerConfig
+from crowdfm.planning.controller import Controller
 from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads, set_torch_threads
 from crowdfm.threads import torch_threads as pinned_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
@@ -263,7 +263,7 @@ class PlanLog:
 def simulate_episode(world, planner: Planner, seed: int) -> Trace:
     """Run one closed-loop episode from world.reset(seed) to its outcome; the trace of it."""
     robot = world.config.robot
-    controller = Controller(ControllerConfig(v_max=robot.v_max, omega_max=robot.omega_max))
+    controller = Controller(robot=robot)
     obs = world.reset(seed)
     planner.reset()
     global_path = np.array(world.global_path, np.float64)  # (L, 2) at t = 0; the world may re-plan later

@@ -7,7 +7,8 @@ the limits.
 
 The controller is the last line of defence before the robot: whatever it is given (NaN or inf coefficients or
 command, wrong shapes or dtypes, a malformed command tuple, a `safe` flag that is not a bool, no Plan at all) it
-returns finite commands within [0, v_max] x [-omega_max, omega_max], and brakes (0, 0) on garbage.
+returns finite commands within the robot's limits (`RobotSpec`: [-v_reverse, v_max] x [-omega_max, omega_max]),
+and brakes (0, 0) on garbage.
 `Controller.last_reason` says why the last command is what it is (one of `REASONS`).
 """
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from crowdfm.errors import ConfigError
 from crowdfm.planning.base import Plan
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 
@@ -28,13 +30,11 @@ class ControllerConfig:
     """seconds along the plan to the pure-pursuit target point"""
     speed_time: float = 0.3
     """the commanded speed is the plan's mean speed over the first `speed_time` seconds"""
-    v_max: float = 1.0
-    omega_max: float = 1.5
     turn_gain: float = 2.0
     """rotate-in-place gain (rad/s per rad) when the target is behind or the plan is nearly stationary"""
 
     def __post_init__(self):
-        for name in ("lookahead", "speed_time", "v_max", "omega_max", "turn_gain"):
+        for name in ("lookahead", "speed_time", "turn_gain"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ConfigError(f"ControllerConfig.{name} must be positive, got {v!r}")
@@ -69,9 +69,11 @@ def _finite_real_array(value, shape: tuple[int, ...]) -> np.ndarray | None:
 
 
 class Controller:
-    def __init__(self, config: ControllerConfig = ControllerConfig(), basis: BernsteinBasis = DEFAULT_BASIS):
+    def __init__(self, config: ControllerConfig = ControllerConfig(), basis: BernsteinBasis = DEFAULT_BASIS,
+                 robot: RobotSpec = RobotSpec()):
         self.config = config
         self.basis = basis
+        self.robot = robot
         tau = np.array([config.speed_time, config.lookahead]) / basis.horizon
         self._P = basis.matrices_at(np.clip(tau, 0.0, 1.0))[0]  # (2, n+1): rows at speed_time, lookahead
 
@@ -85,11 +87,11 @@ class Controller:
         if not (np.isfinite(v) and np.isfinite(w)):
             reason, v, w = "non-finite", 0.0, 0.0
         self.last_reason = reason
-        cfg = self.config
-        return float(min(max(v, 0.0), cfg.v_max)), float(min(max(w, -cfg.omega_max), cfg.omega_max))
+        robot = self.robot
+        return float(min(max(v, robot.v_min), robot.v_max)), float(min(max(w, -robot.omega_max), robot.omega_max))
 
     def _command(self, plan) -> tuple[str, float, float]:
-        cfg = self.config
+        cfg, robot = self.config, self.robot
         if not all(hasattr(plan, name) for name in ("safe", "command", "coeffs")):
             return "bad plan", 0.0, 0.0
         if not isinstance(plan.safe, (bool, np.bool_)):
@@ -116,10 +118,10 @@ class Controller:
             return "arrived", 0.0, 0.0
         if abs(angle) > np.pi / 2:  # target behind: turn in place
             return "turn", 0.0, cfg.turn_gain * angle
-        v = min(speed, cfg.v_max)
+        v = min(speed, robot.v_max)
         kappa = 2.0 * float(target[1]) / dist**2
         w = v * kappa if v > 0.1 else cfg.turn_gain * angle
-        w = min(max(w, -cfg.omega_max), cfg.omega_max)
+        w = min(max(w, -robot.omega_max), robot.omega_max)
         # slow down for sharp turns so the path is followed rather than cut
-        v = min(v, cfg.v_max * max(0.2, 1.0 - abs(w) / cfg.omega_max * 0.5))
+        v = min(v, robot.v_max * max(0.2, 1.0 - abs(w) / robot.omega_max * 0.5))
         return "track", v, w

@@ -2,37 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from crowdfm.errors import ConfigError, CrowdFMError
-
-
-@dataclass(frozen=True)
-class RobotConfig:
-    radius: float = 0.3
-    """body radius in m (wall collision when a wall is closer than this)"""
-    v_max: float = 1.0
-    """maximum forward speed, m/s (no reversing)"""
-    omega_max: float = 1.5
-    """maximum turn rate, rad/s"""
-    a_max: float = 1.0
-    """maximum linear acceleration / deceleration, m/s^2"""
-    alpha_max: float = 3.0
-    """maximum angular acceleration, rad/s^2"""
-
-    def __post_init__(self):
-        for name in ("radius", "v_max", "omega_max", "a_max", "alpha_max"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ConfigError(f"RobotConfig.{name} must be a positive finite number, got {v!r}")
+from crowdfm.errors import CrowdFMError
+from crowdfm.robot import RobotSpec
 
 
 class Robot:
     """State (x, y, theta, v, omega) in the world frame; `step` applies a command within the limits."""
 
-    def __init__(self, config: RobotConfig = RobotConfig(), pose=(0.0, 0.0, 0.0)):
+    def __init__(self, config: RobotSpec = RobotSpec(), pose=(0.0, 0.0, 0.0)):
         self.config = config
         self.reset(pose)
 
@@ -55,11 +34,11 @@ class Robot:
     def clip_command(self, v_cmd: float, omega_cmd: float, dt: float) -> tuple[float, float]:
         """The command the robot can realise within its speed and acceleration limits over dt."""
         cfg = self.config
-        v = float(np.clip(v_cmd, 0.0, cfg.v_max))
+        v = float(np.clip(v_cmd, cfg.v_min, cfg.v_max))
         w = float(np.clip(omega_cmd, -cfg.omega_max, cfg.omega_max))
         v = float(np.clip(v, self.v - cfg.a_max * dt, self.v + cfg.a_max * dt))
         w = float(np.clip(w, self.omega - cfg.alpha_max * dt, self.omega + cfg.alpha_max * dt))
-        return max(v, 0.0), w
+        return max(v, cfg.v_min), w
 
     def step(self, v_cmd: float, omega_cmd: float, dt: float) -> None:
         """Apply (v_cmd, omega_cmd) for dt seconds (exact unicycle integration)."""

@@ -30,7 +30,7 @@ AGENT_TYPES = {0: "adult", 1: "child", 2: "robot", 3: "elder"}
 DEFAULT_WAYPOINT_RADIUS = 1.0
 """arrival radius of a waypoint that has no ``r`` (PEDSIM reads a missing r as 0, which no agent can reach)"""
 ROBOT_RADIUS = 0.3
-"""start and goal must keep this far from every wall (RobotConfig.radius)"""
+"""start and goal must keep this far from every wall (RobotSpec.radius)"""
 MAP_MARGIN = 1.0
 """start and goal may lie this far outside the bounds of the walls and waypoints"""
 

@@ -23,7 +23,8 @@ from crowdfm.sim.crowd import Crowd, CrowdConfig
 from crowdfm.sim.global_path import GlobalPlanner, OccupancyGrid, subgoal_on_path
 from crowdfm.sim.lidar import Lidar, LidarConfig
 from crowdfm.sim.perception import TrackerConfig, downsample_points, track_pedestrians, world_to_ego
-from crowdfm.sim.robot import Robot, RobotConfig
+from crowdfm.robot import RobotSpec
+from crowdfm.sim.robot import Robot
 from crowdfm.sim.scenario import Scenario
 
 OUTCOMES = ("success", "collision_pedestrian", "collision_wall", "timeout")
@@ -53,7 +54,7 @@ class WorldConfig:
     """re-plan the global path when the robot is farther than this from it, m"""
     grid_resolution: float = 0.1
     """global-path grid cell size, m"""
-    robot: RobotConfig = field(default_factory=RobotConfig)
+    robot: RobotSpec = field(default_factory=RobotSpec)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     crowd: CrowdConfig = field(default_factory=CrowdConfig)

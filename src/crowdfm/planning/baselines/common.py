@@ -15,7 +15,7 @@ import numpy as np
 
 from crowdfm.errors import ConfigError
 from crowdfm.planning.base import Plan
-from crowdfm.sim.robot import RobotConfig
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import BernsteinBasis
 
 
@@ -56,7 +56,7 @@ def turned(vector: np.ndarray, angle: float) -> np.ndarray:
     return np.array([c * vector[0] - s * vector[1], s * vector[0] + c * vector[1]])
 
 
-def dynamic_window(v0: float, omega0: float, robot: RobotConfig, dt: float) -> tuple[float, float, float, float]:
+def dynamic_window(v0: float, omega0: float, robot: RobotSpec, dt: float) -> tuple[float, float, float, float]:
     """(v_lo, v_hi, omega_lo, omega_hi): the commands reachable within one step dt from (v0, omega0)."""
     v0 = _clip(float(v0), 0.0, robot.v_max)
     omega0 = _clip(float(omega0), -robot.omega_max, robot.omega_max)
@@ -68,7 +68,7 @@ def dynamic_window(v0: float, omega0: float, robot: RobotConfig, dt: float) -> t
     )
 
 
-def steer(desired: np.ndarray, window: tuple[float, float, float, float], cfg: SteerConfig, robot: RobotConfig) -> tuple[float, float]:
+def steer(desired: np.ndarray, window: tuple[float, float, float, float], cfg: SteerConfig, robot: RobotSpec) -> tuple[float, float]:
     """The unicycle command within `window` that best follows the desired velocity `desired` (2,) (ego frame):
     turn at error / turn_time, drive the desired speed when roughly aligned, only turn when it is far off."""
     dx, dy = float(desired[0]), float(desired[1])
@@ -101,7 +101,7 @@ def arc_poses(v: np.ndarray, omega: np.ndarray, times: np.ndarray) -> tuple[np.n
 
 def pursuit_path(
     desired_at: Callable[[np.ndarray, np.ndarray, float], np.ndarray], v0: float, omega0: float, cfg: SteerConfig,
-    robot: RobotConfig, dt: float, times: np.ndarray,
+    robot: RobotSpec, dt: float, times: np.ndarray,
 ) -> np.ndarray:
     """The path (T, 2) at `times` of a unicycle starting at the origin with (v0, omega0) that steers, step by
     step within its dynamic window, towards desired_at(position (2,), velocity (2,), t) -> (2,): a desired
@@ -130,7 +130,7 @@ def _arc_step(dist: float, theta: float) -> tuple[float, float]:
     return radius * math.sin(theta), 2.0 * radius * math.sin(theta / 2) ** 2
 
 
-def braking_path(v0: float, robot: RobotConfig, times: np.ndarray) -> np.ndarray:
+def braking_path(v0: float, robot: RobotSpec, times: np.ndarray) -> np.ndarray:
     """(T, 2) straight-ahead path of the robot braking from v0 at a_max."""
     t = np.minimum(times, max(v0, 0.0) / robot.a_max)
     x = max(v0, 0.0) * t - 0.5 * robot.a_max * t**2

@@ -37,7 +37,7 @@ from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.baselines.common import arc_poses, braking_path, check_positive, dynamic_window, velocity_plan, wrap_angle
-from crowdfm.sim.robot import RobotConfig
+from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 
@@ -45,7 +45,7 @@ from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 class DWAConfig:
     """Dynamic window approach settings."""
 
-    robot: RobotConfig = field(default_factory=RobotConfig)
+    robot: RobotSpec = field(default_factory=RobotSpec)
     """robot radius, speed and acceleration limits"""
     dt: float = 0.1
     """control period in seconds (the window is what one period can reach)"""

@@ -14,14 +14,14 @@ import numpy as np
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.baselines.common import SteeringPlanner, SteerConfig, check_positive, dynamic_window, pursuit_path, steer, velocity_plan
-from crowdfm.sim.robot import RobotConfig
+from crowdfm.robot import RobotSpec
 
 
 @dataclass(frozen=True)
 class GoalConfig:
     """Go-to-goal planner settings."""
 
-    robot: RobotConfig = field(default_factory=RobotConfig)
+    robot: RobotSpec = field(default_factory=RobotSpec)
     """robot speed and acceleration limits"""
     steer: SteerConfig = field(default_factory=SteerConfig)
     """how the direction to the subgoal becomes (v, omega)"""

@@ -37,7 +37,7 @@ from crowdfm.planning.baselines.common import (
     SteeringPlanner,
     SteerConfig, braking_path, check_positive, dynamic_window, pursuit_path, steer, turned, velocity_plan,
 )
-from crowdfm.sim.robot import RobotConfig
+from crowdfm.robot import RobotSpec
 
 EPS = 1e-5  # RVO_EPSILON
 
@@ -46,7 +46,7 @@ EPS = 1e-5  # RVO_EPSILON
 class ORCAConfig:
     """ORCA settings."""
 
-    robot: RobotConfig = field(default_factory=RobotConfig)
+    robot: RobotSpec = field(default_factory=RobotSpec)
     """robot radius, speed and acceleration limits"""
     steer: SteerConfig = field(default_factory=SteerConfig)
     """how the ORCA velocity becomes (v, omega)"""

@@ -32,14 +32,14 @@ from crowdfm.planning.baselines.common import (
     SteeringPlanner,
     SteerConfig, check_positive, dynamic_window, pursuit_path, steer, turned, velocity_plan,
 )
-from crowdfm.sim.robot import RobotConfig
+from crowdfm.robot import RobotSpec
 
 
 @dataclass(frozen=True)
 class SFMConfig:
     """Social force model settings (defaults after Helbing and Molnar 1995, scaled to a 0.3 m robot)."""
 
-    robot: RobotConfig = field(default_factory=RobotConfig)
+    robot: RobotSpec = field(default_factory=RobotSpec)
     """robot radius, speed and acceleration limits"""
     steer: SteerConfig = field(default_factory=SteerConfig)
     """how the desired velocity becomes (v, omega)"""
