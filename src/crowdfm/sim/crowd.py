@@ -21,20 +21,43 @@ radius, cycling through its cluster's route. A queue entry sends it to the end o
 in line (slot k stands k x spacing behind the head, against the queue direction); the agent at the head is
 served for a Gamma(2, 0.5) s time (PEDSIM's Erlang draw) and then released to its next route entry.
 Elders (type 3) stand still, as in pedsim_simulator.
+
+Spawning: each agent draws up to SPAWN_ATTEMPTS uniform places in its cluster's box (grown by spawn_spacing
+every 40 tries) and takes the first that is `spawn_spacing` from every agent placed before it, farther than
+`radius` from every wall, in sight of the box centre and on the `WalkableArea` (free space reachable from the
+robot's start or goal or a waypoint: not inside a pillar's outline, not outside the building). What cannot be
+spawned is never dropped silently:
+- a cluster whose box centre is not on the walkable area (inside a wall outline, outside the building or the
+  map) raises ScenarioError naming the cluster (file line, index, position);
+- more pedestrians than the walkable area can hold at spawn_spacing (hexagonal packing) raise ScenarioError;
+- a cluster that is merely too crowded places as many as fit: the rest stay invalid (`valid` False), and
+  `spawn_report` counts them and says why in a warning (also issued as a RuntimeWarning).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from crowdfm.errors import ConfigError, CrowdFMError
-from crowdfm.sim.scenario import Scenario, nearest_walls
+from crowdfm.errors import ConfigError, CrowdFMError, ScenarioError
+from crowdfm.sim.global_path import OccupancyGrid
+from crowdfm.sim.scenario import MAP_MARGIN, Scenario, check_size, nearest_walls
 
 ELDER_TYPE = 3
 _WALKING, _TO_QUEUE, _IN_QUEUE, _IDLE = 0, 1, 2, 3
+SPAWN_ATTEMPTS = 400
+"""places drawn per agent before it is given up"""
+SPAWN_GROW_EVERY = 40
+"""the spawn box grows by spawn_spacing on every side after this many failed places"""
+WALKABLE_RESOLUTION = 0.1
+"""cell side of the walkable-area grid, m"""
+WALKABLE_CLEARANCE = 0.15
+"""walkable cells keep this far from the rasterised walls, m: wider than the rasterisation's error, so wall
+outlines are closed on the grid, and closing no gap a pedestrian (0.4 m wide) could pass"""
 
 
 @dataclass(frozen=True)
@@ -106,7 +129,8 @@ class CrowdConfig:
     service_scale: float = 0.5
     """Gamma scale of the service time, s"""
     spawn_spacing: float = 0.6
-    """minimum centre distance between spawned agents, m; a crowded spawn box grows until they fit"""
+    """minimum centre distance between spawned agents, m (at least WALKABLE_RESOLUTION); a crowded spawn box
+    grows until they fit"""
 
     def __post_init__(self):
         non_negative = {"speed_std", "random_weight", "social_weight", "obstacle_weight", "along_wall_weight",
@@ -121,6 +145,8 @@ class CrowdConfig:
                 raise ConfigError(f"CrowdConfig.{f.name} must be a {need} finite number, got {v!r}")
         if self.speed_min > self.speed_max:
             raise ConfigError(f"CrowdConfig.speed_min={self.speed_min} exceeds speed_max={self.speed_max}")
+        if self.spawn_spacing < WALKABLE_RESOLUTION:
+            raise ConfigError(f"CrowdConfig.spawn_spacing must be >= {WALKABLE_RESOLUTION} m, got {self.spawn_spacing!r}")
         if self.max_speed_factor < 1:
             raise ConfigError(f"CrowdConfig.max_speed_factor must be >= 1, got {self.max_speed_factor}")
 
@@ -220,7 +246,12 @@ def obstacle_forces(positions: np.ndarray, nearest: tuple, config: CrowdConfig) 
 
 
 def segments_cross(p0: np.ndarray, p1: np.ndarray, walls: np.ndarray) -> np.ndarray:
-    """(P,) whether the motion p0 -> p1 (P, 2) properly crosses any wall segment (W, 4)."""
+    """(P,) whether the motion p0 -> p1 (P, 2) properly crosses any wall segment (W, 4); many motions are
+    taken in chunks of about 2^20 motion-wall pairs (bounded memory, same result)."""
+    chunk = max(1, (1 << 20) // max(len(walls), 1))
+    if len(p0) > chunk:
+        return np.concatenate([segments_cross(p0[i:i + chunk], p1[i:i + chunk], walls)
+                               for i in range(0, len(p0), chunk)])
 
     def orient(a, b, c):
         ab, ac = b - a, c - a
@@ -232,16 +263,118 @@ def segments_cross(p0: np.ndarray, p1: np.ndarray, walls: np.ndarray) -> np.ndar
     return cross.any(axis=1)
 
 
+# ------------------------------------------------------------------------------------------------ spawning
+@dataclass(frozen=True, eq=False)
+class WalkableArea:
+    """Where pedestrians may spawn: the cells of a WALKABLE_RESOLUTION grid over the scenario's bounds (plus
+    MAP_MARGIN) that keep WALKABLE_CLEARANCE from the walls and are 4-connected to a seed: the robot's start
+    or goal, or a waypoint or queue (an occupied seed counts through its nearest free cell). Without seeds
+    every free cell is walkable."""
+
+    grid: OccupancyGrid
+    """the rasterised walls, inflated by WALKABLE_CLEARANCE"""
+    walkable: np.ndarray
+    """(nx, ny) bool"""
+
+    @classmethod
+    def of(cls, scenario: Scenario, walls: np.ndarray) -> "WalkableArea":
+        """The walkable area of `scenario`, whose walls are `walls` (W, 4)."""
+        xmin, ymin, xmax, ymax = scenario.bounds
+        m = MAP_MARGIN
+        grid = OccupancyGrid.from_walls(walls, (xmin - m, ymin - m, xmax + m, ymax + m),
+                                        resolution=WALKABLE_RESOLUTION, inflation=WALKABLE_CLEARANCE)
+        free = ~grid.occupied  # (nx, ny)
+        labels, _ = ndimage.label(free)  # (nx, ny) 0 on occupied cells
+        seeds = [p for p in (scenario.start, scenario.goal) if p is not None]
+        seeds += [(w.x, w.y) for w in scenario.waypoints.values()] + [(q.x, q.y) for q in scenario.queues.values()]
+        if not seeds:
+            return cls(grid, free)
+        cells = grid.cell_of(np.asarray(seeds, dtype=np.float64).reshape(-1, 2))  # (S, 2)
+        if not free[cells[:, 0], cells[:, 1]].all() and free.any():
+            nearest = ndimage.distance_transform_edt(~free, return_distances=False, return_indices=True)
+            cells = nearest[:, cells[:, 0], cells[:, 1]].T  # (S, 2) nearest free cells
+        reached = np.setdiff1d(labels[cells[:, 0], cells[:, 1]], [0])
+        return cls(grid, np.isin(labels, reached))
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(K,) bool: the points (K, 2) lie on walkable cells (False off the grid)."""
+        cells = np.floor((points - self.grid.origin) / self.grid.resolution).astype(np.int64)  # (K, 2)
+        inside = np.all((cells >= 0) & (cells < self.grid.shape), axis=1)
+        out = np.zeros(len(points), dtype=bool)
+        out[inside] = self.walkable[cells[inside, 0], cells[inside, 1]]
+        return out
+
+    @property
+    def area(self) -> float:
+        """walkable area, m^2"""
+        return float(self.walkable.sum()) * self.grid.resolution ** 2
+
+
+class _SpacingGrid:
+    """Spawned positions hashed into cells of side `spacing` over `area`'s grid, so that "is any placed agent
+    nearer than spacing?" looks at 3 x 3 cells. A cell holds at most 4 points spaced that far apart."""
+
+    SLOTS = 4
+
+    def __init__(self, area: WalkableArea, spacing: float):
+        self.origin, self.spacing = np.asarray(area.grid.origin), spacing
+        extent = np.array(area.grid.shape) * area.grid.resolution
+        shape = np.ceil(extent / spacing).astype(np.int64) + 3  # empty cells of margin on every side
+        self.points = np.full((*shape, self.SLOTS, 2), np.inf)  # (cx, cy, SLOTS, 2) inf: empty slot
+        self.used = np.zeros(shape, dtype=np.int64)  # (cx, cy) slots taken
+
+    def _cell(self, points: np.ndarray) -> np.ndarray:
+        return np.floor((points - self.origin) / self.spacing).astype(np.int64) + 1  # (K, 2)
+
+    def clear(self, points: np.ndarray) -> np.ndarray:
+        """(K,) bool: no placed point within `spacing` of each of `points` (K, 2), which lie on the grid."""
+        c = self._cell(points)  # (K, 2)
+        off = np.arange(-1, 2)
+        near = self.points[c[:, 0, None, None] + off[:, None], c[:, 1, None, None] + off]  # (K, 3, 3, SLOTS, 2)
+        d = near - points[:, None, None, None]
+        return ~np.any(np.sqrt(np.sum(d * d, axis=-1)) < self.spacing, axis=(1, 2, 3))
+
+    def add(self, point: np.ndarray) -> None:
+        ix, iy = self._cell(point[None])[0]
+        self.points[ix, iy, self.used[ix, iy]] = point
+        self.used[ix, iy] += 1
+
+
+@dataclass(frozen=True)
+class SpawnReport:
+    """How many pedestrians a Crowd was asked for and how many it placed (for results.json)."""
+
+    requested: int
+    """pedestrians the scenario asks for (the sum of its clusters' n)"""
+    spawned: int
+    """pedestrians placed (`valid` True); the others never enter the simulation"""
+    clusters: tuple[tuple[int, int], ...]
+    """(requested, spawned) per cluster, in the order of `scenario.agents`"""
+    warnings: tuple[str, ...]
+    """one line per cluster that could not place all of its pedestrians"""
+
+    def as_dict(self) -> dict:
+        return {"requested": self.requested, "spawned": self.spawned,
+                "clusters": [list(c) for c in self.clusters], "warnings": list(self.warnings)}
+
+
+def _cluster_name(scenario: Scenario, index: int) -> str:
+    c = scenario.agents[index]
+    line = f":{c.line}" if c.line else ""
+    return f"{scenario.source}{line}: <agent> cluster {index} at ({c.x:g}, {c.y:g})"
+
+
 # -------------------------------------------------------------------------------------------------- crowd
 class Crowd:
-    """The pedestrians of a scenario. Arrays (P = pedestrians): `positions (P, 2)`, `velocities (P, 2)`,
-    `radii (P,)`, `desired_speeds (P,)`, `valid (P,)` (False for an agent that found no free spawn place: it
-    stays out of the simulation), `types (P,)`, `groups (P,)` group id, `completed (P,)` route entries
-    reached, `time` in s."""
+    """The pedestrians of a scenario. Arrays (P = pedestrians asked for): `positions (P, 2)`,
+    `velocities (P, 2)`, `radii (P,)`, `desired_speeds (P,)`, `valid (P,)` (False for an agent that found no
+    free spawn place: it stays out of the simulation), `types (P,)`, `groups (P,)` group id, `completed (P,)`
+    route entries reached, `time` in s. `spawn_report` (SpawnReport) counts the agents asked for and placed."""
 
     def __init__(
         self, scenario: Scenario, rng: np.random.Generator | int | None = None, config: CrowdConfig = CrowdConfig()
     ):
+        check_size(scenario)  # before anything of the crowd's size is allocated
         self.scenario = scenario
         self.config = config
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
@@ -267,7 +400,8 @@ class Crowd:
     # ---------------------------------------------------------------------------------------- set-up
     def _build_routes(self) -> None:
         sc = self.scenario
-        wp_ids, q_ids = list(sc.waypoints), list(sc.queues)
+        wp_ids = {w: k for k, w in enumerate(sc.waypoints)}
+        q_ids = {q: k for k, q in enumerate(sc.queues)}
         self.waypoint_pos = np.array([[w.x, w.y] for w in sc.waypoints.values()]).reshape(-1, 2)  # (N_wp, 2)
         self.waypoint_r = np.array([w.r for w in sc.waypoints.values()])  # (N_wp,)
         self.queue_pos = np.array([[q.x, q.y] for q in sc.queues.values()]).reshape(-1, 2)  # (Q, 2)
@@ -281,29 +415,74 @@ class Crowd:
         for ci, c in enumerate(sc.agents):
             for k, (kind, ref) in enumerate(c.route):
                 self.route_kind[ci, k] = 0 if kind == "waypoint" else 1
-                self.route_target[ci, k] = wp_ids.index(ref) if kind == "waypoint" else q_ids.index(ref)
+                self.route_target[ci, k] = wp_ids[ref] if kind == "waypoint" else q_ids[ref]
 
     def _spawn(self) -> tuple[np.ndarray, np.ndarray]:
-        """Uniform positions in each cluster's box, clear of walls and of each other, and in sight of the box
-        centre (so never behind a wall or inside a pillar). A crowded box grows until the agents fit."""
-        cfg = self.config
-        positions = np.zeros((len(self.cluster), 2))
-        valid = np.zeros(len(self.cluster), dtype=bool)
+        """Positions (P, 2) and valid (P,): see the module docstring ("Spawning"). Sets `spawn_report`."""
+        cfg, sc = self.config, self.scenario
+        area = WalkableArea.of(sc, self.walls)
+        self._check_room(area)
+        taken = _SpacingGrid(area, cfg.spawn_spacing)
+        positions = np.zeros((len(self.cluster), 2))  # (P, 2)
+        valid = np.zeros(len(self.cluster), dtype=bool)  # (P,)
         for p, ci in enumerate(self.cluster):
-            c = self.scenario.agents[ci]
+            c = sc.agents[ci]
             centre, half = np.array([c.x, c.y]), np.array([c.dx, c.dy]) / 2
-            for attempt in range(400):
-                cand = centre + self.rng.uniform(-1, 1, 2) * (half + cfg.spawn_spacing * (attempt // 40))
-                if valid.any() and np.min(np.linalg.norm(positions[valid] - cand, axis=1)) < cfg.spawn_spacing:
-                    continue
-                if len(self.walls) and (
-                    nearest_walls(cand[None], self.walls)[2][0] <= cfg.radius
-                    or segments_cross(centre[None], cand[None], self.walls)[0]
-                ):
-                    continue
-                positions[p], valid[p] = cand, True
-                break
+            attempt, batch = 0, 4
+            while attempt < SPAWN_ATTEMPTS:
+                # draw a batch of tries at once; keep the generator where one-by-one drawing would leave it
+                m = min(batch, SPAWN_ATTEMPTS - attempt)
+                state = self.rng.bit_generator.state
+                grow = cfg.spawn_spacing * (np.arange(attempt, attempt + m) // SPAWN_GROW_EVERY)  # (m,)
+                cand = centre + self.rng.uniform(-1, 1, (m, 2)) * (half + grow[:, None])  # (m, 2)
+                ok = area.contains(cand)
+                ok[ok] = taken.clear(cand[ok])
+                if len(self.walls) and ok.any():
+                    k = np.flatnonzero(ok)
+                    ok[k] = (nearest_walls(cand[k], self.walls)[2] > cfg.radius) & ~segments_cross(
+                        np.repeat(centre[None], len(k), axis=0), cand[k], self.walls)
+                if ok.any():
+                    first = int(np.argmax(ok))
+                    self.rng.bit_generator.state = state
+                    self.rng.uniform(-1, 1, (first + 1, 2))  # the tries up to the one taken
+                    positions[p], valid[p] = cand[first], True
+                    taken.add(cand[first])
+                    break
+                attempt, batch = attempt + m, batch * 4
+        self._report(valid)
         return positions, valid
+
+    def _check_room(self, area: WalkableArea) -> None:
+        """Raise ScenarioError for a cluster whose box centre is off the walkable area, or for more pedestrians
+        than the walkable area holds at spawn_spacing (hexagonal packing)."""
+        sc, spacing = self.scenario, self.config.spawn_spacing
+        for ci, c in enumerate(sc.agents):
+            if c.n and not area.contains(np.array([[c.x, c.y]]))[0]:
+                raise ScenarioError(
+                    f"{_cluster_name(sc, ci)} with n={c.n}: its spawn box centre is not on the walkable area "
+                    f"(inside a wall outline, or outside the building or the map: not reachable from the robot's "
+                    f"start, goal or a waypoint)"
+                )
+        capacity = int(area.area * 2 / (np.sqrt(3) * spacing ** 2))
+        if len(self.cluster) > capacity:
+            raise ScenarioError(
+                f"scenario {sc.name} ({sc.source}) asks for {len(self.cluster)} pedestrians, but its walkable "
+                f"area of {area.area:.0f} m^2 holds at most {capacity} at spawn_spacing {spacing:g} m"
+            )
+
+    def _report(self, valid: np.ndarray) -> None:
+        """Set `spawn_report` from `valid` (P,) and warn about every cluster that is short of pedestrians."""
+        sc = self.scenario
+        per_cluster = tuple((c.n, int(valid[self.cluster == ci].sum())) for ci, c in enumerate(sc.agents))
+        notes = tuple(
+            f"{_cluster_name(sc, ci)}: placed {got} of {want} pedestrians; no free place {self.config.spawn_spacing:g} "
+            f"m from the others within {self.config.spawn_spacing * (SPAWN_ATTEMPTS // SPAWN_GROW_EVERY - 1):g} m "
+            f"around its {sc.agents[ci].dx:g} x {sc.agents[ci].dy:g} m box after {SPAWN_ATTEMPTS} tries each"
+            for ci, (want, got) in enumerate(per_cluster) if got < want
+        )
+        for note in notes:
+            warnings.warn(note, RuntimeWarning, stacklevel=4)
+        self.spawn_report = SpawnReport(len(valid), int(valid.sum()), per_cluster, notes)
 
     def _make_groups(self) -> np.ndarray:
         """Group id per agent: within each cluster, sizes ~ Poisson(lambda) | >= 1; a leader and its nearest

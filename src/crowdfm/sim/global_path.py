@@ -23,6 +23,15 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from crowdfm.errors import ConfigError, CrowdFMError, ScenarioError, check_finite
+from crowdfm.sim.scenario import MAX_WALLS
+
+MAX_GRID_CELLS = 4_000_000
+"""cells of one occupancy grid: 200 m x 200 m at 0.1 m (the largest real world, ~32 x 28 m, has ~90k); the
+planner's graph and its cached cost-to-go fields take ~100 bytes per cell"""
+MAX_WALL_SAMPLES = 100_000_000
+"""points sampled along the walls to rasterise them (4 per cell crossed): ~2,500 km of wall at 0.1 m"""
+_SAMPLE_CHUNK = 1 << 20
+"""wall samples rasterised at once (bounds the memory)"""
 
 
 def _point(name: str, value) -> np.ndarray:
@@ -68,17 +77,35 @@ class OccupancyGrid:
         if walls.ndim != 2 or walls.shape[1] != 4:
             raise ScenarioError(f"walls must have shape (W, 4) [x1, y1, x2, y2], got {walls.shape}")
         check_finite("walls", walls)
-        shape = (int(np.ceil((xmax - xmin) / resolution)), int(np.ceil((ymax - ymin) / resolution)))
+        if len(walls) > MAX_WALLS:
+            raise ScenarioError(f"{len(walls)} wall segments are over the limit of {MAX_WALLS}")
+        size = np.ceil(np.array([xmax - xmin, ymax - ymin]) / resolution)  # float: no overflow before the check
+        if not size.prod() <= MAX_GRID_CELLS:
+            raise ScenarioError(
+                f"occupancy grid of {size[0]:.3g} x {size[1]:.3g} cells ({xmax - xmin:.3g} m x {ymax - ymin:.3g} m "
+                f"at {resolution:g} m) is over the limit of {MAX_GRID_CELLS} cells"
+            )
+        shape = (int(size[0]), int(size[1]))
 
         # sample each segment every resolution / 4 (both ends included) and mark the cells hit
         length = np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1])  # (W,)
-        n = np.ceil(length / (resolution / 4)).astype(np.int64) + 1  # (W,) samples per wall
-        frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(np.maximum(n - 1, 1), n)
-        p1, p2 = np.repeat(walls[:, :2], n, axis=0), np.repeat(walls[:, 2:], n, axis=0)  # (S, 2)
-        cells = np.floor((p1 + frac[:, None] * (p2 - p1) - [xmin, ymin]) / resolution).astype(np.int64)
-        inside = np.all((cells >= 0) & (cells < shape), axis=1)
+        samples = np.ceil(length / (resolution / 4)) + 1  # (W,) float: no overflow before the check
+        if not samples.sum() <= MAX_WALL_SAMPLES:
+            raise ScenarioError(
+                f"walls of {length.sum():.3g} m in all need {samples.sum():.3g} samples at {resolution:g} m, "
+                f"over the limit of {MAX_WALL_SAMPLES}"
+            )
+        n = samples.astype(np.int64)  # (W,) samples per wall
+        first = np.cumsum(n) - n  # (W,) index of each wall's first sample
         wall_cells = np.zeros(shape, dtype=bool)
-        wall_cells[cells[inside, 0], cells[inside, 1]] = True
+        for s0 in range(0, int(n.sum()), _SAMPLE_CHUNK):
+            k = np.arange(s0, min(s0 + _SAMPLE_CHUNK, int(n.sum())))  # (S,) sample indices
+            w = np.searchsorted(first, k, side="right") - 1  # (S,) their walls
+            frac = (k - first[w]) / np.maximum(n[w] - 1, 1)
+            p1, p2 = walls[w, :2], walls[w, 2:]  # (S, 2)
+            cells = np.floor((p1 + frac[:, None] * (p2 - p1) - [xmin, ymin]) / resolution).astype(np.int64)
+            inside = np.all((cells >= 0) & (cells < shape), axis=1)
+            wall_cells[cells[inside, 0], cells[inside, 1]] = True
         if wall_cells.any():
             distance = ndimage.distance_transform_edt(~wall_cells, sampling=resolution)
         else:

@@ -34,6 +34,23 @@ ROBOT_RADIUS = 0.3
 MAP_MARGIN = 1.0
 """start and goal may lie this far outside the bounds of the walls and waypoints"""
 
+# Size limits, checked while a file is read (and again by `check_size` for scenarios built in code), so that a
+# world too big to simulate is refused with a one-line error before anything large is allocated. Each is far
+# above every real world: the paper's PEDSIM files are ~30 x 30 m with <= 79 walls, <= 8 clusters, <= 60
+# pedestrians and routes of <= 6 entries; BARN worlds have <= ~250 walls.
+MAX_AGENTS = 10_000
+"""pedestrians per scenario (the social force pairs every agent with its neighbours within 10 m)"""
+MAX_CLUSTERS = 1_000
+"""<agent> clusters per scenario"""
+MAX_ROUTE = 1_000
+"""route entries per cluster"""
+MAX_WAYPOINTS = 10_000
+"""waypoints and queues per scenario"""
+MAX_WALLS = 20_000
+"""wall segments per scenario (the LiDAR and the crowd test every wall at every step)"""
+MAX_COORDINATE = 1e6
+"""largest magnitude of any number in a scenario file, m (or degrees for a queue direction)"""
+
 # Named worlds that are not file stems. Every file stem on the scenario path is a name as well.
 ALIASES: dict[str, str] = {
     "lobby_5": "eng_hall_5",
@@ -100,6 +117,8 @@ class AgentCluster:
     """0 adult, 1 child, 3 elder (2, the robot, never appears here)"""
     route: list[tuple[str, str]] = field(default_factory=list)
     """route entries ("waypoint", id) or ("queue", id), cycled through in order"""
+    line: int = 0
+    """line of its <agent> element in the scenario file (0: not read from a file)"""
 
 
 @dataclass
@@ -191,6 +210,8 @@ def _attr(path: Path, el: _Element, key: str, kind=float, default=None):
         raise ScenarioError(f"{where} attribute {key}={raw!r} is not a number") from None
     if not math.isfinite(value):
         raise ScenarioError(f"{where} attribute {key}={raw!r} must be finite")
+    if abs(value) > MAX_COORDINATE:
+        raise ScenarioError(f"{where} attribute {key}={raw!r} exceeds the limit |{key}| <= {MAX_COORDINATE:g}")
     if kind is int:
         if value != int(value):
             raise ScenarioError(f"{where} attribute {key}={raw!r} must be an integer")
@@ -206,10 +227,12 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
     queues: dict[str, Queue] = {}
     clusters: list[AgentCluster] = []
     route_refs: list[tuple[AgentCluster, _Element]] = []
+    count = {"obstacle": 0, "waypoint": 0, "agent": 0, "route": 0, "pedestrians": 0}
     for el in _read_elements(path):
         a = lambda key, kind=float, default=None: _attr(path, el, key, kind, default)  # noqa: E731
         if el.tag == "scenario":
             continue
+        _count_element(path, el, count)
         if el.tag == "obstacle":
             walls.append([a("x1"), a("y1"), a("x2"), a("y2")])
         elif el.tag in ("waypoint", "queue"):
@@ -231,7 +254,12 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
                 raise ScenarioError(
                     f"{path}:{el.line}: <agent> type={agent_type} is unknown (known: {AGENT_TYPES})"
                 )
-            clusters.append(AgentCluster(a("x"), a("y"), n, dx, dy, agent_type))
+            if agent_type != ROBOT_TYPE:
+                count["pedestrians"] += n
+                if count["pedestrians"] > MAX_AGENTS:
+                    raise ScenarioError(f"{path}:{el.line}: <agent> n={n} brings the pedestrians to "
+                                        f"{count['pedestrians']}, over the limit of {MAX_AGENTS} per scenario")
+            clusters.append(AgentCluster(a("x"), a("y"), n, dx, dy, agent_type, line=el.line))
         else:  # addwaypoint / addqueue: nested in an <agent> (checked), so the last cluster read is theirs
             a("id", str)
             route_refs.append((clusters[-1], el))
@@ -258,6 +286,41 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
         bounds=compute_bounds(wall_array, [(w.x, w.y) for w in waypoints.values()]),
         source=str(path),
     )
+
+
+_LIMITS = {  # counted element -> (limit, what it counts)
+    "obstacle": (MAX_WALLS, "wall segments"),
+    "waypoint": (MAX_WAYPOINTS, "waypoints and queues"),
+    "agent": (MAX_CLUSTERS, "agent clusters"),
+    "route": (MAX_ROUTE, "route entries in one cluster"),
+}
+
+
+def _count_element(path: Path, el: _Element, count: dict[str, int]) -> None:
+    """Count `el` in `count` and raise ScenarioError at the first element over its limit (`_LIMITS`)."""
+    key = {"queue": "waypoint", "addwaypoint": "route", "addqueue": "route"}.get(el.tag, el.tag)
+    if key == "agent":
+        count["route"] = 0
+    count[key] += 1
+    limit, what = _LIMITS[key]
+    if count[key] > limit:
+        raise ScenarioError(f"{path}:{el.line}: <{el.tag}> is one too many: more than {limit} {what} per scenario")
+
+
+def check_size(scenario: Scenario) -> None:
+    """Raise ScenarioError when `scenario` exceeds a size limit (MAX_AGENTS, MAX_WALLS, ...): for scenarios
+    built in code or rescaled; files are checked element by element while they are read."""
+    sizes = [
+        (scenario.num_pedestrians, MAX_AGENTS, "pedestrians"),
+        (len(scenario.walls), MAX_WALLS, "wall segments"),
+        (len(scenario.waypoints) + len(scenario.queues), MAX_WAYPOINTS, "waypoints and queues"),
+        (len(scenario.agents), MAX_CLUSTERS, "agent clusters"),
+        (max([len(c.route) for c in scenario.agents], default=0), MAX_ROUTE, "route entries in one cluster"),
+    ]
+    for value, limit, what in sizes:
+        if value > limit:
+            raise ScenarioError(f"scenario {scenario.name} ({scenario.source}) has {value} {what}, "
+                                f"over the limit of {limit}")
 
 
 def compute_bounds(walls: np.ndarray, points) -> tuple[float, float, float, float]:
@@ -356,7 +419,12 @@ def validate_point(scenario: Scenario, which: str, point) -> np.ndarray:
 
 def nearest_walls(points: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For points (P, 2) and segments walls (W >= 1, 4): the index (P,) of the nearest segment, the closest
-    point on it (P, 2) and the distance (P,)."""
+    point on it (P, 2) and the distance (P,). Many points are taken in chunks of about 2^20 point-wall pairs,
+    which bounds the memory and leaves every row's result unchanged."""
+    chunk = max(1, (1 << 20) // max(len(walls), 1))
+    if len(points) > chunk:
+        parts = [nearest_walls(points[i:i + chunk], walls) for i in range(0, len(points), chunk)]
+        return tuple(np.concatenate(arrays) for arrays in zip(*parts))
     ax, ay, bx, by = (walls[:, k] for k in range(4))  # (W,)
     abx, aby = bx - ax, by - ay
     inv_len2 = 1.0 / np.maximum(abx * abx + aby * aby, 1e-12)
@@ -373,8 +441,14 @@ def nearest_walls(points: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np
 def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, goal=None) -> Scenario:
     """Apply the pedestrian count, fill in start/goal (caller, file, paper defaults) and validate them."""
     if agents is not None:
-        if isinstance(agents, bool) or int(agents) != agents:
+        try:
+            integral = not isinstance(agents, bool) and int(agents) == agents
+        except (TypeError, ValueError, OverflowError):
+            integral = False
+        if not integral:
             raise ScenarioError(f"agents must be an integer, got {agents!r}")
+        if agents > MAX_AGENTS:
+            raise ScenarioError(f"agents={agents} is over the limit of {MAX_AGENTS} pedestrians per scenario")
         for cluster, n in zip(scenario.agents, rescale_counts([c.n for c in scenario.agents], int(agents))):
             cluster.n = n
     stem = Path(scenario.source).stem
@@ -393,6 +467,7 @@ def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, g
                 f"give one with --{which} X Y"
             )
         setattr(scenario, which, validate_point(scenario, which, value))
+    check_size(scenario)
     return scenario
 
 
