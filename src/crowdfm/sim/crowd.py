@@ -30,8 +30,9 @@ spawned is never dropped silently:
 - a cluster whose box centre is not on the walkable area (inside a wall outline, outside the building or the
   map) raises ScenarioError naming the cluster (file line, index, position);
 - more pedestrians than the walkable area can hold at spawn_spacing (hexagonal packing) raise ScenarioError;
-- a cluster that is merely too crowded places as many as fit: the rest stay invalid (`valid` False), and
-  `spawn_report` counts them and says why in a warning (also issued as a RuntimeWarning).
+- a cluster that is merely too crowded places agents until one of them finds no place: it and the cluster's
+  later agents stay invalid (`valid` False, never simulated), and `spawn_report` counts them and says why in
+  a warning (also issued as a RuntimeWarning).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from scipy.spatial import cKDTree
 
 from crowdfm.errors import ConfigError, CrowdFMError, ScenarioError
 from crowdfm.sim.global_path import OccupancyGrid
-from crowdfm.sim.scenario import MAP_MARGIN, Scenario, check_size, nearest_walls
+from crowdfm.sim.scenario import GRID_RESOLUTION, MAP_MARGIN, Scenario, check_size, nearest_walls
 
 ELDER_TYPE = 3
 _WALKING, _TO_QUEUE, _IN_QUEUE, _IDLE = 0, 1, 2, 3
@@ -53,7 +54,7 @@ SPAWN_ATTEMPTS = 400
 """places drawn per agent before it is given up"""
 SPAWN_GROW_EVERY = 40
 """the spawn box grows by spawn_spacing on every side after this many failed places"""
-WALKABLE_RESOLUTION = 0.1
+WALKABLE_RESOLUTION = GRID_RESOLUTION
 """cell side of the walkable-area grid, m"""
 WALKABLE_CLEARANCE = 0.15
 """walkable cells keep this far from the rasterised walls, m: wider than the rasterisation's error, so wall
@@ -263,6 +264,17 @@ def segments_cross(p0: np.ndarray, p1: np.ndarray, walls: np.ndarray) -> np.ndar
     return cross.any(axis=1)
 
 
+def _smallest_stable(values: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k smallest of values (n,): the set of the first k of a stable argsort, in O(n)."""
+    if k >= len(values):
+        return np.arange(len(values))
+    if k <= 0:
+        return np.zeros(0, dtype=np.int64)
+    threshold = values[np.argpartition(values, k - 1)[:k]].max()
+    ties = np.flatnonzero(values <= threshold)  # ascending: a stable sort of them keeps index order
+    return ties[np.argsort(values[ties], kind="stable")[:k]]
+
+
 # ------------------------------------------------------------------------------------------------ spawning
 @dataclass(frozen=True, eq=False)
 class WalkableArea:
@@ -425,7 +437,10 @@ class Crowd:
         taken = _SpacingGrid(area, cfg.spawn_spacing)
         positions = np.zeros((len(self.cluster), 2))  # (P, 2)
         valid = np.zeros(len(self.cluster), dtype=bool)  # (P,)
+        full = np.zeros(len(sc.agents), dtype=bool)  # (C,) a cluster one of whose agents found no place
         for p, ci in enumerate(self.cluster):
+            if full[ci]:  # its box has no room left: the cluster's later agents are not tried
+                continue
             c = sc.agents[ci]
             centre, half = np.array([c.x, c.y]), np.array([c.dx, c.dy]) / 2
             attempt, batch = 0, 4
@@ -449,6 +464,7 @@ class Crowd:
                     taken.add(cand[first])
                     break
                 attempt, batch = attempt + m, batch * 4
+            full[ci] = not valid[p]
         self._report(valid)
         return positions, valid
 
@@ -490,17 +506,18 @@ class Crowd:
         groups = np.arange(len(self.cluster))
         next_id = 0
         for ci in range(len(self.scenario.agents)):
-            free = [int(p) for p in np.flatnonzero((self.cluster == ci) & self.valid)]
-            while free:
+            free = np.flatnonzero((self.cluster == ci) & self.valid)  # (F,) ascending, not yet in a group
+            while len(free):
                 size = 0
                 while size == 0:
                     size = int(self.rng.poisson(self.config.group_size_lambda))
-                leader, rest = free[0], free[1:]
-                dist = np.linalg.norm(self.positions[rest] - self.positions[leader], axis=1)
-                members = [leader] + [rest[k] for k in np.argsort(dist, kind="stable")[: size - 1]]
-                groups[members] = next_id
+                rest = free[1:]
+                dist = np.linalg.norm(self.positions[rest] - self.positions[free[0]], axis=1)  # (F - 1,)
+                chosen = np.zeros(len(rest), dtype=bool)
+                chosen[_smallest_stable(dist, size - 1)] = True
+                groups[free[0]] = groups[rest[chosen]] = next_id
                 next_id += 1
-                free = [p for p in free if p not in members]
+                free = rest[~chosen]
         return groups
 
     # -------------------------------------------------------------------------------------- routing

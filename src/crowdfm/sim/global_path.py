@@ -23,11 +23,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from crowdfm.errors import ConfigError, CrowdFMError, ScenarioError, check_finite
-from crowdfm.sim.scenario import MAX_WALLS
+from crowdfm.sim.scenario import MAX_GRID_CELLS, MAX_WALLS
 
-MAX_GRID_CELLS = 4_000_000
-"""cells of one occupancy grid: 200 m x 200 m at 0.1 m (the largest real world, ~32 x 28 m, has ~90k); the
-planner's graph and its cached cost-to-go fields take ~100 bytes per cell"""
 MAX_WALL_SAMPLES = 100_000_000
 """points sampled along the walls to rasterise them (4 per cell crossed): ~2,500 km of wall at 0.1 m"""
 _SAMPLE_CHUNK = 1 << 20

@@ -50,6 +50,12 @@ MAX_WALLS = 20_000
 """wall segments per scenario (the LiDAR and the crowd test every wall at every step)"""
 MAX_COORDINATE = 1e6
 """largest magnitude of any number in a scenario file, m (or degrees for a queue direction)"""
+MAX_GRID_CELLS = 4_000_000
+"""cells of one grid over the map (the global path's occupancy grid, the walkable area): 200 m x 200 m at
+0.1 m, where the largest real world (~32 x 28 m) has ~90k; the planner's graph and its cached cost-to-go
+fields take ~100 bytes per cell"""
+GRID_RESOLUTION = 0.1
+"""cell side of the grids over the map (WorldConfig.grid_resolution's default, the walkable area), m"""
 
 # Named worlds that are not file stems. Every file stem on the scenario path is a name as well.
 ALIASES: dict[str, str] = {
@@ -158,10 +164,31 @@ class _Element:
     line: int
 
 
+_LIMITS = {  # counted element -> (limit, what it counts)
+    "obstacle": (MAX_WALLS, "wall segments"),
+    "waypoint": (MAX_WAYPOINTS, "waypoints and queues"),
+    "agent": (MAX_CLUSTERS, "agent clusters"),
+    "route": (MAX_ROUTE, "route entries in one cluster"),
+}
+
+
+def _count_element(path: Path, el: _Element, count: dict[str, int]) -> None:
+    """Count `el` in `count` and raise ScenarioError at the first element over its limit (`_LIMITS`)."""
+    key = {"queue": "waypoint", "addwaypoint": "route", "addqueue": "route"}.get(el.tag, el.tag)
+    if key == "agent":
+        count["route"] = 0
+    count[key] += 1
+    limit, what = _LIMITS[key]
+    if count[key] > limit:
+        raise ScenarioError(f"{path}:{el.line}: <{el.tag}> is one too many: more than {limit} {what} per scenario")
+
+
 def _read_elements(path: Path) -> list[_Element]:
-    """All elements of the file in document order, nesting checked against `_CHILDREN`."""
+    """All elements of the file in document order, nesting checked against `_CHILDREN` and counts against
+    the size limits (`_LIMITS`) as they are read."""
     out: list[_Element] = []
     stack: list[_Element] = []
+    count = dict.fromkeys(_LIMITS, 0)
     parser = expat.ParserCreate()
 
     def start(tag, attrs):
@@ -173,6 +200,8 @@ def _read_elements(path: Path) -> list[_Element]:
             raise ScenarioError(
                 f"{path}:{el.line}: unknown element <{tag}> {where} (allowed: {', '.join(sorted(allowed)) or 'none'})"
             )
+        if tag != "scenario":
+            _count_element(path, el, count)
         out.append(el)
         stack.append(el)
 
@@ -210,7 +239,7 @@ def _attr(path: Path, el: _Element, key: str, kind=float, default=None):
         raise ScenarioError(f"{where} attribute {key}={raw!r} is not a number") from None
     if not math.isfinite(value):
         raise ScenarioError(f"{where} attribute {key}={raw!r} must be finite")
-    if abs(value) > MAX_COORDINATE:
+    if kind is float and abs(value) > MAX_COORDINATE:
         raise ScenarioError(f"{where} attribute {key}={raw!r} exceeds the limit |{key}| <= {MAX_COORDINATE:g}")
     if kind is int:
         if value != int(value):
@@ -227,12 +256,11 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
     queues: dict[str, Queue] = {}
     clusters: list[AgentCluster] = []
     route_refs: list[tuple[AgentCluster, _Element]] = []
-    count = {"obstacle": 0, "waypoint": 0, "agent": 0, "route": 0, "pedestrians": 0}
+    pedestrians = 0
     for el in _read_elements(path):
         a = lambda key, kind=float, default=None: _attr(path, el, key, kind, default)  # noqa: E731
         if el.tag == "scenario":
             continue
-        _count_element(path, el, count)
         if el.tag == "obstacle":
             walls.append([a("x1"), a("y1"), a("x2"), a("y2")])
         elif el.tag in ("waypoint", "queue"):
@@ -255,10 +283,10 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
                     f"{path}:{el.line}: <agent> type={agent_type} is unknown (known: {AGENT_TYPES})"
                 )
             if agent_type != ROBOT_TYPE:
-                count["pedestrians"] += n
-                if count["pedestrians"] > MAX_AGENTS:
-                    raise ScenarioError(f"{path}:{el.line}: <agent> n={n} brings the pedestrians to "
-                                        f"{count['pedestrians']}, over the limit of {MAX_AGENTS} per scenario")
+                pedestrians += n
+                if pedestrians > MAX_AGENTS:
+                    raise ScenarioError(f"{path}:{el.line}: <agent> n={n} brings the pedestrians to {pedestrians}, "
+                                        f"over the limit of {MAX_AGENTS} per scenario")
             clusters.append(AgentCluster(a("x"), a("y"), n, dx, dy, agent_type, line=el.line))
         else:  # addwaypoint / addqueue: nested in an <agent> (checked), so the last cluster read is theirs
             a("id", str)
@@ -288,25 +316,6 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
     )
 
 
-_LIMITS = {  # counted element -> (limit, what it counts)
-    "obstacle": (MAX_WALLS, "wall segments"),
-    "waypoint": (MAX_WAYPOINTS, "waypoints and queues"),
-    "agent": (MAX_CLUSTERS, "agent clusters"),
-    "route": (MAX_ROUTE, "route entries in one cluster"),
-}
-
-
-def _count_element(path: Path, el: _Element, count: dict[str, int]) -> None:
-    """Count `el` in `count` and raise ScenarioError at the first element over its limit (`_LIMITS`)."""
-    key = {"queue": "waypoint", "addwaypoint": "route", "addqueue": "route"}.get(el.tag, el.tag)
-    if key == "agent":
-        count["route"] = 0
-    count[key] += 1
-    limit, what = _LIMITS[key]
-    if count[key] > limit:
-        raise ScenarioError(f"{path}:{el.line}: <{el.tag}> is one too many: more than {limit} {what} per scenario")
-
-
 def check_size(scenario: Scenario) -> None:
     """Raise ScenarioError when `scenario` exceeds a size limit (MAX_AGENTS, MAX_WALLS, ...): for scenarios
     built in code or rescaled; files are checked element by element while they are read."""
@@ -321,6 +330,14 @@ def check_size(scenario: Scenario) -> None:
         if value > limit:
             raise ScenarioError(f"scenario {scenario.name} ({scenario.source}) has {value} {what}, "
                                 f"over the limit of {limit}")
+    xmin, ymin, xmax, ymax = scenario.bounds
+    size = np.ceil(np.array([xmax - xmin, ymax - ymin]) / GRID_RESOLUTION + 2 * MAP_MARGIN / GRID_RESOLUTION)
+    if not size.prod() <= MAX_GRID_CELLS:
+        raise ScenarioError(
+            f"scenario {scenario.name} ({scenario.source}) spans {xmax - xmin:.3g} m x {ymax - ymin:.3g} m: a "
+            f"{GRID_RESOLUTION:g} m grid over it (with a {MAP_MARGIN:g} m margin) has {size.prod():.3g} cells, "
+            f"over the limit of {MAX_GRID_CELLS}"
+        )
 
 
 def compute_bounds(walls: np.ndarray, points) -> tuple[float, float, float, float]:

@@ -91,8 +91,11 @@ class World:
             raise ScenarioError(f"scenario {scenario.name!r} has no robot start/goal: pass start and goal")
         self.lidar = Lidar(self.config.lidar)
         self.robot = Robot(self.config.robot)
-        grid = OccupancyGrid.from_walls(scenario.walls, scenario.bounds, resolution=self.config.grid_resolution,
-                                        inflation=self.config.robot.radius)
+        try:
+            grid = OccupancyGrid.from_walls(scenario.walls, scenario.bounds, resolution=self.config.grid_resolution,
+                                            inflation=self.config.robot.radius)
+        except ScenarioError as e:
+            raise ScenarioError(f"scenario {scenario.name} ({scenario.source}): {e}") from None
         self.global_planner = GlobalPlanner(grid)
         self.global_path = np.zeros((0, 2))
         self.frames: list[dict] = []
