@@ -258,3 +258,13 @@ def test_check_type_covers_literals_tuples_and_unions():
                       (1.5, Optional[int]), ([1], str)):
         with pytest.raises(ConfigError, match="x must be"):
             check_type(value, tp, "x")
+
+
+def test_results_record_how_many_pedestrians_were_placed(tmp_path):
+    """60 asked of the corridor, 50 fit: results.json says both and carries the spawn warning."""
+    with pytest.warns(RuntimeWarning, match="placed"):
+        run(planner="goal", scenario="corridor", out=str(tmp_path / "r"), episodes=1, seed=0, agents=60,
+            time_limit=0.5)
+    results = json.loads((tmp_path / "r" / "results.json").read_text())
+    assert results["agents_requested"] == 60 and results["agents"] < 60
+    assert len(results["spawn_warnings"]) >= 1 and "placed" in results["spawn_warnings"][0]

@@ -452,7 +452,9 @@ def run(
     _check_resume(out_dir, spec)
     for folder in (out_dir, out_dir / "traces", out_dir / "episodes", out_dir / "renders"):
         remove_stale_temporaries(folder)  # left by writers that were killed mid-write
-    header = {"planner": planner, "scenario": world.scenario.name, "agents": len(world.crowd.positions), "seed": seed}
+    spawn = world.crowd.spawn_report  # episode 0's crowd: how many of the requested pedestrians were placed
+    header = {"planner": planner, "scenario": world.scenario.name, "agents": spawn.spawned,
+              "agents_requested": spawn.requested, "spawn_warnings": list(spawn.warnings), "seed": seed}
 
     todo = [i for i in range(episodes)
             if not _check_episode(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
