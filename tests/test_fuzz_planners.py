@@ -159,8 +159,8 @@ def check_plan(plan: Plan, where: str) -> None:
     if plan.command is not None:
         assert len(plan.command) == 2 and np.isfinite(plan.command).all(), f"{where}: command {plan.command}"
     v, w = CONTROLLER.command(plan)
-    cfg = CONTROLLER.config
-    assert 0.0 <= v <= cfg.v_max and abs(w) <= cfg.omega_max, f"{where}: command ({v}, {w})"
+    robot = CONTROLLER.robot
+    assert 0.0 <= v <= robot.v_max and abs(w) <= robot.omega_max, f"{where}: command ({v}, {w})"
     assert not CONTROLLER.last_reason.startswith(("bad", "non-finite")), f"{where}: {CONTROLLER.last_reason}"
     if not plan.safe:
         assert (v, w) == (0.0, 0.0)

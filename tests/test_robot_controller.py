@@ -173,6 +173,6 @@ def test_controller_output_is_always_finite_and_limited(values, command, safe):
     plan = Plan(coeffs=np.array(values).reshape(2, 11), waypoints=np.zeros((50, 2)), safe=safe, command=command)
     v, w = ctl.command(plan)
     assert type(v) is float and type(w) is float
-    assert 0.0 <= v <= ctl.config.v_max and abs(w) <= ctl.config.omega_max
+    assert 0.0 <= v <= ctl.robot.v_max and abs(w) <= ctl.robot.omega_max
     if not safe or ctl.last_reason.startswith(("bad", "non-finite")):
         assert (v, w) == (0.0, 0.0)
