@@ -14,6 +14,7 @@ from crowdfm.planning.baselines.dwa import DWAConfig, distance_to_peds, distance
 from crowdfm.planning.baselines.orca import ORCAConfig, linear_program2, linear_program3, orca_halfplanes
 from crowdfm.planning.baselines.sfm import SFMConfig, ellipse
 from crowdfm.planning.controller import Controller
+from crowdfm.planning.selection import plan_safety
 from crowdfm.robot import RobotSpec
 from crowdfm.sim.robot import Robot
 from crowdfm.trajectory import DEFAULT_BASIS
@@ -268,8 +269,9 @@ def test_commands_within_limits_and_outputs_finite(name, seed):
         if plan.costs is not None:
             assert not np.any(np.isnan(plan.costs))
         v_lo, v_hi, w_lo, w_hi = dynamic_window(float(obs.velocity[0]), omega, ROBOT, 0.1)
-        if plan.command is None:  # the controller brakes: the robot turns as far towards 0 as it can
-            assert not plan.safe
+        assert plan.safe == plan_safety(plan.coeffs, obs)[0]  # the one definition of Plan.safe
+        if plan.command is None:  # no admissible motion: a braking path; the robot turns as far towards 0 as it can
+            assert not plan.info["feasible"]
             omega = float(np.clip(0.0, w_lo, w_hi))
             continue
         v, w = plan.command
@@ -336,8 +338,9 @@ def test_pursuit_path_respects_speed_limit_and_reset_clears_state():
 # --- closed loop ----------------------------------------------------------------------------------------------
 
 
-def drive(name, points_world, peds_world, goal=(7.0, 0.0), steps=150):
+def drive(name, points_world, peds_world, goal=(7.0, 0.0), steps=150, ignore_safe=False):
     """Run a planner through the controller on a Robot among static points and constant-velocity pedestrians.
+    ignore_safe: drive the planner's own motion even where `Plan.safe` says the controller should brake.
     Returns (distance to goal at the end, min distance to a point, min distance to a pedestrian centre)."""
     planner, controller, robot = make_planner(name), Controller(), Robot()
     goal, peds = np.asarray(goal, float), np.asarray(peds_world, float).reshape(-1, 4).copy()
@@ -353,7 +356,10 @@ def drive(name, points_world, peds_world, goal=(7.0, 0.0), steps=150):
         ego_peds = np.concatenate([to_ego(peds[:, :2]), peds[:, 2:] @ np.array([[c, -s], [s, c]])], axis=1)
         obs = make_obs(pts[np.argsort(np.linalg.norm(pts, axis=1))[:100]], ego_peds,
                        subgoal=rel_goal * min(1.0, 3.0 / dist), v=robot.v)
-        robot.step(*controller.command(planner.plan(obs)), 0.1)
+        plan = planner.plan(obs)
+        if ignore_safe:
+            plan.safe = True
+        robot.step(*controller.command(plan), 0.1)
         peds[:, :2] += 0.1 * peds[:, 2:]
         min_point = min(min_point, np.linalg.norm(points_world - robot.position, axis=1).min())
         if len(peds):
@@ -371,16 +377,20 @@ def test_closed_loop_around_a_pillar(name):
     assert to_goal < 0.5 and to_point > ROBOT.radius, (to_goal, to_point)
 
 
-def test_closed_loop_goal_hits_the_pillar():
-    _, to_point, _ = drive("goal", PILLAR, [])
+def test_closed_loop_goal_hits_the_pillar_unless_the_safety_net_brakes():
+    """`goal` drives straight at the pillar; `Plan.safe` (contact within the first second) makes the controller
+    brake before contact."""
+    _, to_point, _ = drive("goal", PILLAR, [], ignore_safe=True)
     assert to_point < ROBOT.radius
+    to_goal, to_point, _ = drive("goal", PILLAR, [])
+    assert ROBOT.radius <= to_point < ROBOT.radius + 1.0 and to_goal > 1.0  # stopped in front of it
 
 
 @pytest.mark.parametrize("name", AVOIDERS)
 def test_closed_loop_crossing_pedestrian(name):
     far = np.array([[50.0, 50.0]])  # no static obstacles nearby
     crossing = [[3.0, -3.5, 0.0, 1.0]]  # reaches the robot's path when the robot does
-    _, _, to_goal_planner_ped = drive("goal", far, crossing)
+    _, _, to_goal_planner_ped = drive("goal", far, crossing, ignore_safe=True)
     assert to_goal_planner_ped < 0.5  # without avoidance this is a collision
     to_goal, _, to_ped = drive(name, far, crossing)
     assert to_goal < 0.5 and to_ped > 0.5, (to_goal, to_ped)
@@ -390,6 +400,6 @@ def test_closed_loop_crossing_pedestrian(name):
 def test_closed_loop_head_on_pedestrian(name):
     far = np.array([[50.0, 50.0]])
     head_on = [[7.0, 0.05, -0.8, 0.0]]
-    assert drive("goal", far, head_on)[2] < 0.5
+    assert drive("goal", far, head_on, ignore_safe=True)[2] < 0.5
     to_goal, _, to_ped = drive(name, far, head_on)
     assert to_goal < 0.5 and to_ped > 0.5, (to_goal, to_ped)

@@ -224,3 +224,142 @@ def test_cost_function_scores_as_its_terms_and_tests_freedom_at_the_free_distanc
 def test_cost_function_reference_is_capped_at_the_goal():
     obs = Observation.empty(goal=(2.0, 0.0))
     assert CostFunction().reference_end(obs).tolist() == pytest.approx([2.0, 0.0])
+
+
+# -------------------------------------------------------------------------------------------------- Plan.safe
+def loop_plan_clearance(coeffs, obs, horizon=1.0, robot=0.3, ped=0.2, point=0.0):
+    """Slow reference: min over basis times t <= horizon, real points and tracks (constant velocity) of the centre
+    distance minus the contact distance."""
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    pos = DEFAULT_BASIS.positions(np.asarray(coeffs, np.float64))
+    best = np.inf
+    for k, t in enumerate(DEFAULT_BASIS.times):
+        if t > horizon + 1e-9:
+            continue
+        for p, m in zip(obs.points, obs.points_mask):
+            if m:
+                best = min(best, math.dist(pos[k], p) - robot - point)
+        for q, m in zip(obs.peds, obs.peds_mask):
+            if m:
+                best = min(best, math.dist(pos[k], q[:2] + q[2:] * t) - robot - ped)
+    return best
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6), horizon=st.sampled_from([0.5, 1.0, 2.0]))
+def test_plan_safety_matches_a_loop(seed, horizon):
+    from crowdfm.planning.selection import plan_safety
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    rng = np.random.default_rng(seed)
+    obs = observation(rng.uniform(-1, 3, (4, 2)), np.c_[rng.uniform(-1, 3, (2, 2)), rng.normal(0, 0.8, (2, 2))])
+    coeffs = DEFAULT_BASIS.straight_line((0, 0), rng.uniform([0.2, -0.5], [1.0, 0.5])) + rng.normal(0, 0.1, (2, 11))
+    coeffs[:, 0] = 0.0
+    safe, clearance = plan_safety(coeffs, obs, SafetyModel(safe_horizon=horizon), RobotSpec())
+    want = loop_plan_clearance(coeffs, obs, horizon)
+    assert clearance == pytest.approx(want, abs=1e-6)
+    if abs(want) > 1e-6:
+        assert safe == (want >= 0)
+
+
+def test_plan_safety_flags_contact_within_the_first_second_only():
+    from crowdfm.planning.selection import plan_safety
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    ahead = DEFAULT_BASIS.straight_line((0, 0), (1.0, 0.0))  # 1 m/s straight ahead
+    assert not plan_safety(ahead, observation([[0.8, 0.0]], []))[0]  # a wall point reached after 0.5 s
+    assert plan_safety(ahead, observation([[1.8, 0.0]], []))[0]  # reached after 1.5 s: not this cycle's business
+    assert not plan_safety(ahead, observation([], [[0.2, 0.0, 0.0, 0.0]]))[0]  # a pedestrian on the robot
+    assert not plan_safety(np.full((2, 11), np.nan), observation([], []))[0]  # garbage is never safe
+
+
+def test_dwa_moving_into_a_wall_it_touches_is_not_safe():
+    """The probe's B4: points 0.2 m ahead (already inside the robot) at 0.3 m/s; and a pedestrian on the robot."""
+    from crowdfm.planning.base import make_planner
+
+    obs = observation(np.c_[np.full(5, 0.2), np.linspace(-0.4, 0.4, 5)], [])
+    obs.velocity[:] = (0.3, 0.0)
+    assert not make_planner("dwa").plan(obs).safe
+    crowded = observation([], [[0.0, 0.0, 0.0, 0.0]])
+    crowded.velocity[:] = (0.6, 0.0)
+    for name in ("dwa", "sfm", "orca", "goal", "cem"):
+        assert not make_planner(name).plan(crowded).safe, name
+
+
+@pytest.mark.parametrize("name", ["goal", "dwa", "sfm", "orca", "cem", "cfm", "crowdfm"])
+def test_every_planner_reports_safe_by_the_one_definition(name):
+    from crowdfm.planning.base import make_planner
+    from crowdfm.planning.selection import plan_safety
+
+    rng = np.random.default_rng(7)
+    planner = make_planner(name)
+    config = getattr(planner, "config", None)
+    safety, robot = getattr(config, "safety", SafetyModel()), getattr(config, "robot", RobotSpec())
+    for _ in range(4):
+        obs = observation(rng.uniform(-1, 4, (6, 2)), np.c_[rng.uniform(0, 4, (2, 2)), rng.normal(0, 0.8, (2, 2))])
+        obs.velocity[:] = (rng.uniform(0, 1), 0.0)
+        plan = planner.plan(obs)
+        assert plan.safe == plan_safety(plan.coeffs, obs, safety, robot)[0], name
+
+
+# -------------------------------------------------------------------------------------------------- ghosts
+def test_points_on_tracked_pedestrians_are_left_out_with_a_ghost_radius():
+    from crowdfm.planning.obstacles import near_tracks
+
+    obs = observation([[2.0, 0.2], [2.3, 0.0], [4.0, 0.0], [1.0, 1.0]], [[2.0, 0.0, 0.0, 0.5]])
+    np.testing.assert_array_equal(near_tracks(obs, 0.35)[:4], [True, True, False, False])
+    kept = build_obstacles(obs, ghost_radius=0.35)
+    static = kept.states[: kept.num_static][kept.mask[: kept.num_static]]
+    assert sorted(map(tuple, static[:, :2].tolist())) == [(1.0, 1.0), (4.0, 0.0)]
+    assert int(kept.mask[kept.num_static:].sum()) == 1  # the pedestrian stays, as a track
+    assert int(build_obstacles(obs).mask[: kept.num_static].sum()) == 4  # radius 0 keeps every point
+
+
+# -------------------------------------------------------------------------------------------------- tiers
+def lines_to(ends, speed_time=5.0):
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    return torch.as_tensor(np.stack([DEFAULT_BASIS.straight_line((0, 0), np.array(e) / speed_time) for e in ends]),
+                           dtype=torch.float32)
+
+
+def test_select_prefers_a_margin_then_free_then_evades():
+    """A pedestrian standing at (3, 0): the straight line hits it, a 0.8 m offset passes with 0.25 m beyond
+    the free distance, a 1.5 m offset with much more."""
+    obs = observation([], [[3.0, 0.0, 0.0, 0.0]])
+    cands = lines_to([(5.0, 0.0), (5.0, 1.6), (5.0, 3.0)])  # (3, 2, 11)
+    rank = torch.tensor([0.0, 1.0, 2.0])  # the straight line is best ranked
+    plain = CostFunction(safety=SafetyModel())
+    choice = plain.select(cands, rank, plain.scene(obs))
+    assert (choice.index, choice.tier) == (1, "free")
+    margin = CostFunction(safety=SafetyModel(prefer=0.5))
+    choice = margin.select(cands, rank, margin.scene(obs))
+    assert (choice.index, choice.tier) == (2, "margin")
+    blocked = observation([], [[3.0, 0.0, 0.0, 0.0], [3.0, 1.2, 0.0, 0.0], [3.0, 2.4, 0.0, 0.0]])
+    ranked = plain.select(cands, rank, plain.scene(blocked))
+    assert (ranked.index, ranked.tier) == (0, "rank") and not ranked.free.any()
+    evading = CostFunction(safety=SafetyModel(evade=True))
+    scene = evading.scene(blocked)
+    choice = evading.select(cands, rank, scene)
+    assert choice.tier == "evade" and len(choice.candidates) == 4  # the straight stop is the last option
+    score = evading.evasion(choice.candidates, scene)
+    assert choice.index == int(torch.argmax(score))
+
+
+def test_evasion_score_matches_a_loop_and_stop_brakes_at_a_max():
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    obs = observation([[2.5, 0.3]], [[3.0, -1.0, 0.0, 0.4]])
+    obs.velocity[:] = (0.8, 0.0)
+    cost = CostFunction(safety=SafetyModel(evade=True, evade_horizon=2.0, evade_slack=0.3))
+    scene = cost.scene(obs)
+    cands = lines_to([(5.0, 0.0), (4.0, -2.0), (3.0, 1.5)])
+    got = cost.evasion(cands, scene).numpy()
+    for c, g in zip(cands.numpy(), got):
+        pos = DEFAULT_BASIS.positions(c.astype(np.float64))
+        want = min(min(math.dist(pos[k], (2.5, 0.3)) - 0.3, math.dist(pos[k], (3.0, -1.0 + 0.4 * t)) - 0.55) + 0.3 * t
+                   for k, t in enumerate(DEFAULT_BASIS.times) if t <= 2.0 + 1e-9)
+        assert g == pytest.approx(want, abs=1e-4)
+    stop = DEFAULT_BASIS.positions(cost.stop(scene).numpy().astype(np.float64))
+    assert stop[-1, 0] == pytest.approx(0.8**2 / 2, abs=0.02) and np.abs(stop[:, 1]).max() < 1e-6  # 0.32 m

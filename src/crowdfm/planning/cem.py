@@ -21,8 +21,8 @@ One cycle:
    (mu <- (1 - mean_rate) mu + mean_rate mu_new, the same for the covariance), and replace the non-elites by
    the best (by J before projection) of `oversample` times as many samples from it.
 5. The final elites are the candidates: collision-free ones first (the safety model's "free" distance kept over
-   the whole horizon from every obstacle), each group by J; the first is chosen. `safe` is False when none
-   is collision-free (the controller then brakes).
+   the whole horizon from every obstacle), each group by J; the safety model's tiers choose
+   (`CostFunction.select`). `Plan.safe` is the one definition (`plan_safety`: contact-free over the first second).
 """
 
 from __future__ import annotations
@@ -36,9 +36,8 @@ import torch
 from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
-from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
-from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, Scene, free_first
+from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, Scene, free_first, plan_safety
 from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
@@ -175,19 +174,22 @@ class CEMPlanner:
         """One cycle: see the module docstring."""
         warm = self._shift(self._previous) if (self.config.warm_start and self._previous is not None) else None
         out = self._optimise(observation, warm)
-        coeffs = out.coeffs.numpy()
-        safe = bool(out.free[0])
-        self._previous = coeffs[0].astype(np.float64)
+        choice = self.cost.select(out.coeffs, out.costs, out.scene)  # the elites are sorted free first, by J
+        coeffs, best = choice.candidates.numpy(), choice.index
+        safe, clearance_now = plan_safety(coeffs[best], observation, self.config.safety, self.config.robot, self.basis)
+        self._previous = coeffs[best].astype(np.float64)
+        costs = np.concatenate([out.costs.numpy(), np.full(len(coeffs) - len(out.costs), np.inf, np.float32)])
         return Plan(
-            coeffs=coeffs[0],
-            waypoints=self.basis.positions(coeffs[0]).astype(np.float32),
+            coeffs=coeffs[best],
+            waypoints=self.basis.positions(coeffs[best]).astype(np.float32),
             safe=safe,
             candidates=coeffs,
-            costs=out.costs.numpy(),
-            chosen=0,
+            costs=costs,
+            chosen=best,
             timings=out.timings,
-            info={"residual": float(out.residuals[0]), "clearance": float(out.clearance[0]),
-                  "num_collision_free": int(out.free.sum()), "warm_start": warm is not None},
+            info={"residual": float(out.residuals[best]) if best < len(out.residuals) else 0.0,
+                  "clearance": float(choice.clearance[best]), "clearance_safe_horizon": clearance_now,
+                  "num_collision_free": int(out.free.sum()), "tier": choice.tier, "warm_start": warm is not None},
         )
 
     def expert_modes(self, observation: Observation, max_modes: int = 8, min_distance: float = 0.5):
@@ -223,7 +225,7 @@ class CEMPlanner:
         t_start = time.perf_counter()
         timings = {"obstacles": 0.0, "sampling": 0.0, "projection": 0.0, "scoring": 0.0}
         obs = observation.sanitized()
-        proj_obs = build_obstacles(obs, pcfg.num_static, pcfg.num_dynamic)
+        proj_obs = cfg.safety.obstacles(obs, pcfg.num_static, pcfg.num_dynamic)
         proj_radii = cfg.safety.distance(proj_obs, "projection", cfg.robot)  # (O,)
         scene = self.cost.scene(obs)  # every obstacle: the costs
         filter_scene = self.cost.scene(obs, proj_obs)  # the projection's obstacles: PRIEST's filter before it

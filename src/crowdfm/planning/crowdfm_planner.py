@@ -8,8 +8,10 @@ One cycle of `crowdfm` (`CrowdFMPlanner.plan`), file by file:
 3. `crowdfm.planning.projection`: refine all K with the PRIEST projection (initial position/velocity/acceleration
    pinned, collision, speed and acceleration constraints), which also gives each candidate's residual;
 4. `crowdfm.planning.selection`: rank by the learned scorer (`selector="scorer"`, `crowdfm.models.scorer`) or by
-   the cost function J (`selector="cost"`), collision-free candidates first (`free_first`). No collision-free
-   candidate -> `safe=False` (the controller brakes).
+   the cost function J (`selector="cost"`), with the safety model's tiers (`CostFunction.select`: collision-free
+   candidates first, those with a margin before them; when none is free, the best-ranked or, with `evade`, the
+   candidate or straight stop that keeps clearest over the next seconds). `Plan.safe` is the one definition
+   (`plan_safety`): the chosen trajectory is contact-free over the first second; else the controller brakes.
 
 Registered names (the paper's ablations):
     cfm           flow + guidance, selection by the cost function, no projection ("vanilla CFM")
@@ -37,9 +39,9 @@ from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
-from crowdfm.planning.obstacles import build_obstacles, nearest_rows
+from crowdfm.planning.obstacles import nearest_rows
 from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
-from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, free_first
+from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, plan_safety
 from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS
 
@@ -163,7 +165,7 @@ class CrowdFMPlanner:
         t0 = time.perf_counter()
         guidance = None
         if cfg.guidance.scale > 0:
-            near = build_obstacles(obs, cfg.guidance.max_points, None)  # the nearest points and every pedestrian
+            near = cfg.safety.obstacles(obs, cfg.guidance.max_points, None)  # the nearest points, every pedestrian
             guidance = CollisionGuidance(cfg.guidance, near, cfg.safety.distance(near, "guidance", cfg.robot))
         xi = sample(self.model, context, cfg.num_samples, steps=cfg.steps, generator=generator or self.generator,
                     guidance=guidance)[0]  # (K, 2, n+1) ego frame, metres
@@ -171,7 +173,7 @@ class CrowdFMPlanner:
 
         t0 = time.perf_counter()
         if cfg.project:
-            near = build_obstacles(obs, cfg.projection.num_static, cfg.projection.num_dynamic)
+            near = cfg.safety.obstacles(obs, cfg.projection.num_static, cfg.projection.num_dynamic)
             xi, residual, _ = self.projection.project(xi, initial_state(obs), near.states, near.mask,
                                                       cfg.safety.distance(near, "projection", cfg.robot))
         else:
@@ -188,25 +190,27 @@ class CrowdFMPlanner:
 
         t0 = time.perf_counter()
         scene = self.cost.scene(obs)  # every point and pedestrian
-        free, clearance = self.cost.collision_free(xi, scene)
         if self.scorer is not None:
             rank = -self.scorer(inputs, xi[None], None)[0]  # (K,) minus the logits
         else:
             rank = self.cost.score(xi, residual, scene)  # (K,) J
-        best = int(free_first(rank, free)[0])
+        choice = self.cost.select(xi, rank, scene)
         timings["selection"] = _ms(t0)
         timings["total"] = _ms(t_total)
-        coeffs = xi.numpy()
+        coeffs, best = choice.candidates.numpy(), choice.index
+        safe, clearance_now = plan_safety(coeffs[best], obs, self.config.safety, self.config.robot)
+        costs = np.concatenate([rank.numpy(), np.full(len(coeffs) - len(rank), np.inf, np.float32)])
         return Plan(
             coeffs=coeffs[best],
             waypoints=DEFAULT_BASIS.positions(coeffs[best]).astype(np.float32),
-            safe=bool(free[best]),
+            safe=safe,
             candidates=coeffs,
-            costs=rank.numpy(),
+            costs=costs,
             chosen=best,
             timings=timings,
-            info={"residual": float(residual[best]), "clearance": float(clearance[best]),
-                  "num_collision_free": int(free.sum())},
+            info={"residual": float(residual[best]) if best < len(residual) else 0.0,
+                  "clearance": float(choice.clearance[best]), "clearance_safe_horizon": clearance_now,
+                  "num_collision_free": int(choice.free.sum()), "tier": choice.tier},
         )
 
 

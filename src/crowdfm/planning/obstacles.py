@@ -52,20 +52,32 @@ def nearest_rows(rows: np.ndarray, mask: np.ndarray, k: int) -> tuple[np.ndarray
     return out, out_mask
 
 
+def near_tracks(obs: Observation, radius: float) -> np.ndarray:
+    """(N_pts,) bool: the points within `radius` of the current position of a real pedestrian track."""
+    tracks = obs.peds[obs.peds_mask, :2]  # (M', 2)
+    if len(tracks) == 0:
+        return np.zeros(len(obs.points), bool)
+    d2 = ((obs.points[:, None, :] - tracks[None]) ** 2).sum(axis=-1)  # (N_pts, M')
+    return d2.min(axis=1) < radius * radius
+
+
 def build_obstacles(
     observation: Observation | list[Observation],
     num_static: int | None = None,
     num_dynamic: int | None = None,
     dtype: torch.dtype = torch.float32,
     device: str | torch.device = "cpu",
+    ghost_radius: float = 0.0,
 ) -> ObstacleSet:
     """The obstacle set of one observation (tensors (O, ...)) or of a list of them (tensors (B, O, ...)).
 
     num_static: how many nearest points to keep (None: all of the observation's point slots).
     num_dynamic: how many nearest pedestrian tracks to keep (None: all of the observation's track slots).
+    ghost_radius: points closer than this to a real track's position are that person's LiDAR returns ("ghosts":
+        held still they would block the person's path for the whole horizon) and are left out (0: keep all).
     """
     if isinstance(observation, Observation):
-        one = build_obstacles([observation], num_static, num_dynamic, dtype, device)
+        one = build_obstacles([observation], num_static, num_dynamic, dtype, device, ghost_radius)
         return ObstacleSet(one.states[0], one.mask[0], one.num_static)
     if len(observation) == 0:
         raise CrowdFMError("build_obstacles needs at least one observation, got an empty list")
@@ -75,7 +87,8 @@ def build_obstacles(
     states, masks = [], []
     for obs in observation:
         obs = obs.sanitized()
-        pts, pts_mask = nearest_rows(obs.points, obs.points_mask, len(obs.points) if num_static is None else num_static)
+        pts_mask = obs.points_mask & ~near_tracks(obs, ghost_radius) if ghost_radius > 0 else obs.points_mask
+        pts, pts_mask = nearest_rows(obs.points, pts_mask, len(obs.points) if num_static is None else num_static)
         peds, peds_mask = nearest_rows(obs.peds, obs.peds_mask, len(obs.peds) if num_dynamic is None else num_dynamic)
         states.append(np.concatenate([np.concatenate([pts, np.zeros_like(pts)], axis=1), peds]))  # (O, 4)
         masks.append(np.concatenate([pts_mask, peds_mask]))

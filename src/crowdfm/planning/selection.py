@@ -37,11 +37,12 @@ import torch
 
 from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
-from crowdfm.planning.obstacles import ObstacleSet, build_obstacles
+from crowdfm.planning.obstacles import ObstacleSet, build_obstacles, predict
 from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
-USES = ("projection", "free", "guidance")
+USES = ("projection", "free", "guidance", "contact")
+"""what the safety model's distances are for; "contact" is the world's contact distance itself (no margin)"""
 
 
 def _check_nonnegative(owner: str, **values) -> None:
@@ -78,18 +79,45 @@ class SafetyModel:
     """margins of the collision-free test"""
     guidance: Clearance = field(default_factory=lambda: Clearance(ped=0.1, point=0.3))
     """margins of the flow guidance's hinge"""
+    prefer: float = 0.0
+    """selection: among the collision-free candidates, those keeping this much more than the "free" distance come
+    first (the "margin" tier), m; 0: no such tier"""
+    evade: bool = False
+    """selection when no candidate is collision-free: True picks the candidate, or a straight stop, with the
+    largest evasion score (`CostFunction.evasion`); False picks the best-ranked one"""
+    evade_horizon: float = 2.0
+    """seconds of look-ahead of the evasion score"""
+    evade_slack: float = 0.25
+    """m/s: the evasion score forgives a conflict this much per second it lies ahead (later ones can still be avoided)"""
+    ghost_radius: float = 0.0
+    """LiDAR points closer than this to a tracked pedestrian's centre are returns from that person, not static
+    obstacles, and are left out of the obstacle sets (the person is there as a track), m; 0: keep every point"""
+    safe_horizon: float = 1.0
+    """`Plan.safe`: the chosen trajectory keeps contact distance from every point and predicted pedestrian over
+    this many seconds (`plan_safety`)"""
 
     def __post_init__(self):
-        _check_nonnegative("SafetyModel", ped_radius=self.ped_radius, point_radius=self.point_radius)
-        for use in USES:
+        _check_nonnegative("SafetyModel", ped_radius=self.ped_radius, point_radius=self.point_radius,
+                           prefer=self.prefer, evade_slack=self.evade_slack, ghost_radius=self.ghost_radius)
+        for name in ("evade_horizon", "safe_horizon"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ConfigError(f"SafetyModel.{name} must be a positive number of seconds, got {v!r}")
+        if not isinstance(self.evade, bool):
+            raise ConfigError(f"SafetyModel.evade must be True or False, got {self.evade!r}")
+        for use in USES[:3]:
             if not isinstance(getattr(self, use), Clearance):
                 raise ConfigError(f"SafetyModel.{use} must be a Clearance, got {getattr(self, use)!r}")
+
+    def obstacles(self, obs: Observation, num_static: int | None = None, num_dynamic: int | None = None) -> ObstacleSet:
+        """The obstacle set of a sanitized observation as this model sees it: ghost points left out."""
+        return build_obstacles(obs, num_static, num_dynamic, ghost_radius=self.ghost_radius)
 
     def body(self, obstacles: ObstacleSet, use: str) -> torch.Tensor:
         """Per slot the obstacle's radius as `use` sees it, body + margin, without the robot (..., O)."""
         if use not in USES:
             raise ConfigError(f"safety use must be one of {USES}, got {use!r}")
-        margin = getattr(self, use)
+        margin = Clearance(ped=0.0, point=0.0) if use == "contact" else getattr(self, use)
         point, ped = self.point_radius + margin.point, self.ped_radius + margin.ped
         slots = obstacles.mask.shape[-1]
         per_slot = torch.full(obstacles.mask.shape, ped, dtype=obstacles.states.dtype, device=obstacles.states.device)
@@ -205,6 +233,8 @@ class Scene:
     """(O,) the collision hinge's circle radius per slot (safety use "projection")"""
     free_distance: torch.Tensor
     """(O,) the collision-free test's centre distance per slot (safety use "free")"""
+    velocity: float
+    """the robot's forward speed, m/s (the stop option of evasion brakes from it)"""
 
 
 class CostFunction:
@@ -230,13 +260,14 @@ class CostFunction:
 
     def scene(self, obs: Observation, obstacles: ObstacleSet | None = None) -> Scene:
         """The scene of a sanitized observation; `obstacles` defaults to every point and pedestrian of it."""
-        obstacles = build_obstacles(obs) if obstacles is None else obstacles
+        obstacles = self.safety.obstacles(obs) if obstacles is None else obstacles
         return Scene(
             obstacles=obstacles,
             positions=obstacles.predict(self._times)[None],
             reference=torch.stack([torch.zeros(2), self.reference_end(obs)]),
             hinge_distance=self.safety.distance(obstacles, "projection", self.robot),
             free_distance=self.safety.distance(obstacles, "free", self.robot),
+            velocity=float(obs.velocity[0]),
         )
 
     def score(self, coeffs: torch.Tensor, residual: torch.Tensor, scene: Scene) -> torch.Tensor:
@@ -257,3 +288,87 @@ class CostFunction:
         clearance = min_clearance(self.basis.positions_torch(coeffs), scene.positions, scene.obstacles.mask[None],
                                   scene.free_distance)
         return clearance >= 0, clearance
+
+    def clearance_profile(self, coeffs: torch.Tensor, scene: Scene) -> torch.Tensor:
+        """(E, N): at each basis time, the smallest centre distance beyond the "free" one over every obstacle
+        (+inf without obstacles)."""
+        positions = self.basis.positions_torch(coeffs)  # (E, N, 2)
+        if scene.positions.shape[1] == 0:
+            return positions.new_full(positions.shape[:2], float("inf"))
+        gap = torch.sqrt(sq_dist(positions, scene.positions)) - _slots(scene.free_distance, positions)  # (E, O, N)
+        return gap.masked_fill(~scene.obstacles.mask[None, :, None], float("inf")).amin(dim=1)
+
+    def evasion(self, coeffs: torch.Tensor, scene: Scene) -> torch.Tensor:
+        """(E,) evasion score: min over the times t <= evade_horizon of clearance(t) + evade_slack * t (m);
+        larger is better. A trajectory that keeps clear now and leaves a conflict for later scores above one that
+        runs into it soon."""
+        times = self._times.to(coeffs.dtype)
+        keep = times <= self.safety.evade_horizon + 1e-9
+        profile = self.clearance_profile(coeffs, scene)[:, keep]  # (E, N')
+        return (profile + self.safety.evade_slack * times[keep]).amin(dim=1)
+
+    def stop(self, scene: Scene) -> torch.Tensor:
+        """(2, n+1) the straight stop: braking at a_max from the current speed along +x, then standing."""
+        v0, a = max(scene.velocity, 0.0), self.robot.a_max
+        t = np.minimum(self.basis.times, v0 / a)
+        path = np.stack([v0 * t - 0.5 * a * t**2, np.zeros_like(t)], axis=1)  # (N, 2)
+        return torch.as_tensor(self.basis.fit(path), dtype=torch.float32)
+
+    def select(self, coeffs: torch.Tensor, rank: torch.Tensor, scene: Scene) -> "Choice":
+        """The selection rule of `cem` and the Crowd-FM planners. Tiers, first that has a candidate wins:
+        "margin"  collision-free with clearance >= prefer (only when prefer > 0), best rank among them;
+        "free"    collision-free, best rank;
+        "evade"   none free and evade: the largest evasion score among the candidates and the straight stop;
+        "rank"    none free, no evade: the best rank."""
+        free, clearance = self.collision_free(coeffs, scene)
+        if bool(free.any()):
+            tier, pool = "free", free
+            if self.safety.prefer > 0:
+                margin = free & (clearance >= self.safety.prefer)
+                if bool(margin.any()):
+                    tier, pool = "margin", margin
+            return Choice(int(free_first(rank, pool)[0]), tier, free, clearance, coeffs)
+        if not self.safety.evade:
+            return Choice(int(free_first(rank, free)[0]), "rank", free, clearance, coeffs)
+        options = torch.cat([coeffs, self.stop(scene)[None].to(coeffs.dtype)])  # (E + 1, 2, n+1): the stop is last
+        score = self.evasion(options, scene)
+        best = int(torch.argmax(score))
+        _, stop_clearance = self.collision_free(options[-1:], scene)
+        return Choice(best, "evade", torch.cat([free, free.new_zeros(1)]), torch.cat([clearance, stop_clearance]),
+                      options)
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What `CostFunction.select` decided."""
+
+    index: int
+    """the chosen row of `candidates`"""
+    tier: str
+    """which rule decided: "margin", "free", "evade" or "rank" (see `CostFunction.select`)"""
+    free: torch.Tensor
+    """(E',) collision-free flags of `candidates`"""
+    clearance: torch.Tensor
+    """(E',) their clearance beyond the "free" distance over the horizon, m"""
+    candidates: torch.Tensor
+    """(E', 2, n+1) the candidates chosen from: the ones given, plus the straight stop last in the "evade" tier"""
+
+
+# ---------------------------------------------------------------------------------------------- Plan.safe
+def plan_safety(coeffs, obs: Observation, safety: SafetyModel = SafetyModel(), robot: RobotSpec = RobotSpec(),
+                basis: BernsteinBasis = DEFAULT_BASIS) -> tuple[bool, float]:
+    """The one definition of `Plan.safe`: the chosen trajectory coeffs (2, n+1) (ego frame) keeps the world's
+    contact distance (robot radius + body) from every point of `obs` and every tracked pedestrian predicted at
+    constant velocity, at every basis time within `safety.safe_horizon` seconds. Returns (safe, clearance m);
+    non-finite coefficients are unsafe. `obs` is sanitized here (NaN points and tracks dropped)."""
+    c = np.asarray(coeffs, np.float64)
+    if c.shape != (2, basis.num_coeffs) or not np.all(np.isfinite(c)):
+        return False, float("-inf")
+    obstacles = safety.obstacles(obs.sanitized(), None, None)
+    keep = basis.times <= safety.safe_horizon + 1e-9
+    times = torch.as_tensor(basis.times[keep])
+    positions = torch.as_tensor((basis.P[keep] @ c.T)[None])  # (1, N', 2)
+    xy = predict(obstacles.states.double(), times)[None]  # (1, O, N', 2)
+    clearance = float(min_clearance(positions, xy, obstacles.mask[None], safety.distance(obstacles, "contact", robot)
+                                    .double())[0])
+    return clearance >= 0, clearance

@@ -14,7 +14,9 @@ from typing import Callable
 import numpy as np
 
 from crowdfm.errors import ConfigError
+from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan
+from crowdfm.planning.selection import plan_safety
 from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import BernsteinBasis
 
@@ -138,12 +140,17 @@ def braking_path(v0: float, robot: RobotSpec, times: np.ndarray) -> np.ndarray:
 
 
 def velocity_plan(
-    path: np.ndarray, command: tuple[float, float] | None, basis: BernsteinBasis, safe: bool = True, **extra
+    path: np.ndarray, command: tuple[float, float] | None, basis: BernsteinBasis, obs: Observation,
+    robot: RobotSpec, feasible: bool = True, **extra
 ) -> Plan:
     """A Plan whose trajectory is `path` (N, 2) at `basis.times` (fit to coefficients) and whose command is
-    (v, omega), or None when unsafe so that the controller brakes. `extra` goes to Plan (timings, info, ...)."""
+    (v, omega), or None (a braking path: the controller tracks it). `safe` is the one definition of
+    `crowdfm.planning.selection.plan_safety` on that trajectory; `feasible` (the planner's own verdict, False when
+    it found no admissible motion) goes to info. `extra` goes to Plan (timings, info, ...)."""
     coeffs = basis.fit(path)  # (2, n+1)
-    return Plan(coeffs=coeffs, waypoints=basis.positions(coeffs), safe=safe, command=command, **extra)
+    safe, clearance = plan_safety(coeffs, obs, robot=robot, basis=basis)
+    info = {**extra.pop("info", {}), "feasible": feasible, "clearance_safe_horizon": clearance}
+    return Plan(coeffs=coeffs, waypoints=basis.positions(coeffs), safe=safe, command=command, info=info, **extra)
 
 
 class SteeringPlanner:

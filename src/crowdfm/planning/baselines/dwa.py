@@ -18,7 +18,7 @@ One cycle:
    each term in [0, 1]. s in [-1, 1] is the worse of the static and the pedestrian score: for an arc that
    never touches, min(clearance, clearance_max) / clearance_max (how far it stays away); for one that
    touches, the fraction of the checked distance / time before contact minus 1 (how late it touches).
-   The cheapest admissible arc wins. No admissible arc: `safe=False` (the controller brakes).
+   The cheapest admissible arc wins. No admissible arc: the braking path (info["feasible"] False).
 
 Weights: heading (1.0) so that in open space the robot turns to the subgoal; clearance (0.8, saturating at
 1.5 m) prefers arcs that keep ~1 m from people and walls without letting far obstacles matter; the velocity
@@ -182,11 +182,12 @@ class DWAPlanner:
         if not admissible.any():
             self._omega = float(np.clip(0.0, w_lo, w_hi))  # the controller brakes; the robot slows its turn too
             path = braking_path(v0, robot, self.basis.times)
-            return velocity_plan(path, None, self.basis, safe=False, timings={"total": _ms(start)}, **extra)
+            return velocity_plan(path, None, self.basis, obs, robot, feasible=False, timings={"total": _ms(start)}, **extra)
         best = int(np.argmin(cost))
         self._omega = float(omega[best])
         return velocity_plan(
-            long_arcs[best], (float(v[best]), float(omega[best])), self.basis, chosen=best, timings={"total": _ms(start)}, **extra
+            long_arcs[best], (float(v[best]), float(omega[best])), self.basis, obs, robot, chosen=best,
+            timings={"total": _ms(start)}, **extra
         )
 
 

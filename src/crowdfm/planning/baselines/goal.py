@@ -46,4 +46,5 @@ class GoalPlanner(SteeringPlanner):
         command = steer(desired, dynamic_window(v0, self._omega, cfg.robot, cfg.dt), cfg.steer, cfg.robot)
         path = pursuit_path(lambda *_: desired, v0, self._omega, cfg.steer, cfg.robot, cfg.dt, self.basis.times)  # (N, 2)
         self._omega = command[1]
-        return velocity_plan(path, command, self.basis, timings={"total": (time.perf_counter() - start) * 1e3})
+        return velocity_plan(path, command, self.basis, obs, cfg.robot,
+                             timings={"total": (time.perf_counter() - start) * 1e3})

@@ -16,8 +16,8 @@ One cycle:
 2. the velocity closest to the preferred one (towards the subgoal at v_max) inside all half-planes and the
    speed disc (incremental 2D LP, `linear_program2`); when the half-planes leave nothing, the velocity that
    violates the pedestrian half-planes least while keeping the static ones (`linear_program3`);
-3. the holonomic velocity becomes (v, omega) by `steer`. `safe=False` only when even the static half-planes
-   cannot be met (the robot is already inside an obstacle's radius): then the controller brakes.
+3. the holonomic velocity becomes (v, omega) by `steer`. A braking path (info["feasible"] False) only when even
+   the static half-planes cannot be met (the robot is already inside an obstacle's radius).
 
 Half-plane convention (RVO2's Line): a point p on the line and a unit direction d; the admissible
 velocities lie on its left: det(d, p - v) <= 0.
@@ -227,9 +227,10 @@ class ORCAPlanner(SteeringPlanner):
         timings = {"total": (time.perf_counter() - start) * 1e3}
         if not safe:  # the controller brakes; the robot slows its turn too
             self._omega = float(np.clip(0.0, window[2], window[3]))
-            return velocity_plan(braking_path(v0, cfg.robot, self.basis.times), None, self.basis, safe=False, info=info)
+            return velocity_plan(braking_path(v0, cfg.robot, self.basis.times), None, self.basis, obs, cfg.robot,
+                                 feasible=False, info=info)
         command = steer(velocity, window, cfg.steer, cfg.robot)
         path = pursuit_path(lambda *_: velocity, v0, self._omega, cfg.steer, cfg.robot, cfg.dt, self.basis.times)  # (N, 2)
         self._omega = command[1]
         timings["total"] = (time.perf_counter() - start) * 1e3
-        return velocity_plan(path, command, self.basis, timings=timings, info=info)
+        return velocity_plan(path, command, self.basis, obs, cfg.robot, timings=timings, info=info)

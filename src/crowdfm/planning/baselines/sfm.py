@@ -140,4 +140,5 @@ class SFMPlanner(SteeringPlanner):
         path = pursuit_path(desired_at, v0, self._omega, cfg.steer, cfg.robot, cfg.dt, self.basis.times)  # (N, 2)
         self._omega = command[1]
         info = {"desired_velocity": desired}
-        return velocity_plan(path, command, self.basis, timings={"total": (time.perf_counter() - start) * 1e3}, info=info)
+        return velocity_plan(path, command, self.basis, obs, cfg.robot,
+                             timings={"total": (time.perf_counter() - start) * 1e3}, info=info)
