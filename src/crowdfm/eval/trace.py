@@ -24,8 +24,8 @@ import numpy as np
 
 from crowdfm.errors import DataError
 from crowdfm.io import atomic_write
+from crowdfm.sim.world import OUTCOMES  # the one list of outcome names (imported by users of this module)
 
-OUTCOMES = ("success", "collision_pedestrian", "collision_wall", "timeout")
 _PRIORITY = ("collision_pedestrian", "collision_wall", "success", "timeout")
 """the order in which events are checked within one frame"""
 TIME_EPS = 1e-9

@@ -8,6 +8,8 @@ circles touch exactly when the collision rule fires.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import os
 from pathlib import Path
 
@@ -19,7 +21,8 @@ from matplotlib.figure import Figure  # a bare Figure, not pyplot: no GUI backen
 from matplotlib.patches import Circle
 
 from crowdfm.errors import ConfigError
-from crowdfm.eval.trace import Trace
+if TYPE_CHECKING:  # only for annotations: viz sits below eval and imports nothing from it
+    from crowdfm.eval.trace import Trace
 
 OUTCOME_COLOURS = {"success": "tab:green", "collision_pedestrian": "tab:red", "collision_wall": "tab:orange",
                    "timeout": "tab:gray"}

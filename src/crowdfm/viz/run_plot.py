@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import os
 from collections import Counter
 from pathlib import Path
@@ -10,7 +12,10 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from crowdfm.errors import CrowdFMError
-from crowdfm.eval.trace import OUTCOMES, Trace
+from crowdfm.sim.world import OUTCOMES
+
+if TYPE_CHECKING:  # only for annotations: viz sits below eval and imports nothing from it
+    from crowdfm.eval.trace import Trace
 from crowdfm.viz.episode import OUTCOME_COLOURS, draw_world, figure_size
 
 
