@@ -157,3 +157,26 @@ class BernsteinBasis:
 
 
 DEFAULT_BASIS = BernsteinBasis()
+
+
+# ---------------------------------------------------------------------------------------------- comparing paths
+def mean_waypoint_distance(a, b):
+    """Mean over the N times of ||a(t) - b(t)||_2: positions a (..., N, 2) and b (..., N, 2), broadcast against
+    each other, -> (...). The HLP of a path against what a person did, a scorer label's distance, the distance
+    between two modes. torch in, torch out (differentiable); numpy in, numpy out."""
+    if isinstance(a, torch.Tensor):
+        return torch.linalg.vector_norm(a - b, dim=-1).mean(dim=-1)
+    return np.linalg.norm(np.asarray(a) - np.asarray(b), axis=-1).mean(axis=-1)
+
+
+def greedy_modes(positions, radius: float, max_modes: int | None = None) -> list[int]:
+    """Distinct modes among trajectories, greedily in their order: trajectory i opens a mode when its
+    `mean_waypoint_distance` to every one that opened a mode before it is >= `radius`; stop once `max_modes`
+    are open. positions (K, N, 2) torch or numpy -> the indices that opened a mode, ascending."""
+    opened: list[int] = []
+    for i in range(len(positions)):
+        if max_modes is not None and len(opened) >= max_modes:
+            break
+        if not opened or bool((mean_waypoint_distance(positions[i], positions[opened]) >= radius).all()):
+            opened.append(i)
+    return opened

@@ -12,7 +12,7 @@ from crowdfm.cli import main as cli_main
 from crowdfm.data.store import ShardStore, make_schema, stack_samples, synthetic_sample
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.eval.flow_quality import (
-    EXPERT, METRICS, PIPELINES, candidate_metrics, eval_flow, greedy_modes, mean_waypoint_distance,
+    EXPERT, METRICS, PIPELINES, candidate_metrics, eval_flow,
 )
 from crowdfm.models.checkpoint import save_model
 from crowdfm.models.encoders import EncoderConfig
@@ -20,7 +20,7 @@ from crowdfm.models.flow import FlowModel, FlowModelConfig
 from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.planning.selection import CostFunction
-from crowdfm.trajectory import DEFAULT_BASIS
+from crowdfm.trajectory import DEFAULT_BASIS, greedy_modes, mean_waypoint_distance
 
 COST = CostFunction()  # the default safety model: free at 0.55 m from a pedestrian's centre, 0.3 m from a point
 
@@ -49,7 +49,9 @@ def test_mean_waypoint_distance_equals_a_loop(a, b, n, seed):
     rng = np.random.default_rng(seed)
     x, y = rng.normal(size=(a, n, 2)), rng.normal(size=(b, n, 2))
     want = np.array([[np.mean([np.hypot(*(x[i, t] - y[j, t])) for t in range(n)]) for j in range(b)] for i in range(a)])
-    np.testing.assert_allclose(mean_waypoint_distance(torch.as_tensor(x), torch.as_tensor(y)).numpy(), want, rtol=1e-12)
+    np.testing.assert_allclose(mean_waypoint_distance(torch.as_tensor(x)[:, None], torch.as_tensor(y)[None]).numpy(),
+                               want, rtol=1e-12)
+    np.testing.assert_allclose(mean_waypoint_distance(x[:, None], y[None]), want, rtol=1e-12)  # numpy alike
 
 
 @settings(max_examples=40, deadline=None)
@@ -60,19 +62,20 @@ def test_greedy_modes_counts_well_separated_clusters(sizes, seed):
     centres = 2.0 * np.arange(len(sizes))
     offsets = np.concatenate([c + rng.uniform(-0.1, 0.1, k) for c, k in zip(centres, sizes)])
     positions = DEFAULT_BASIS.positions_torch(lines(rng.permutation(offsets)))
-    distance = mean_waypoint_distance(positions, positions).numpy()
-    assert greedy_modes(distance, 0.5) == len(sizes)
+    assert len(greedy_modes(positions, 0.5)) == len(sizes)
     # every distinct trajectory is its own mode (distinct in float32: two draws may round to one line)
-    assert greedy_modes(distance, 1e-9) == len(np.unique(offsets.astype(np.float32)))
-    assert greedy_modes(distance, 100.0) == 1
+    assert len(greedy_modes(positions, 1e-9)) == len(np.unique(offsets.astype(np.float32)))
+    assert greedy_modes(positions, 100.0) == [0]
+    assert greedy_modes(positions.numpy(), 0.5) == greedy_modes(positions, 0.5)  # numpy alike
+    assert greedy_modes(positions, 0.5, max_modes=1) == [0]
 
 
 def test_greedy_modes_follows_the_order_like_expert_modes():
     """Offsets 0, 0.4, 0.8: 0 opens a mode, 0.4 is within 0.5 of it, 0.8 is not (0.4 never opened one)."""
     positions = DEFAULT_BASIS.positions_torch(lines([0.0, 0.4, 0.8]))
-    distance = mean_waypoint_distance(positions, positions).numpy()
-    assert greedy_modes(distance, 0.5) == 2
-    assert greedy_modes(distance[[1, 0, 2]][:, [1, 0, 2]], 0.5) == 1  # 0.4 first covers both others
+    assert greedy_modes(positions, 0.5) == [0, 2]
+    assert greedy_modes(positions[[1, 0, 2]], 0.5) == [0]  # 0.4 first covers both others
+    assert greedy_modes(positions[:0], 0.5) == []
 
 
 def test_distances_of_parallel_lines_have_closed_forms():

@@ -17,7 +17,8 @@ and the stored expert modes are scored alike as a reference. Per sample and pipe
     mean_to_expert  mean over candidates of the distance to the nearest expert mode, m
     pairwise        mean over candidate pairs of their mean waypoint distance, m (0 for a single candidate)
     modes           distinct modes: greedy clustering in candidate order, a candidate opens a new mode when its
-                    mean waypoint distance to every mode opened so far is >= mode_radius (like `cem.expert_modes`)
+                    mean waypoint distance to every mode opened so far is >= mode_radius
+                    (`crowdfm.trajectory.greedy_modes`, as `cem.expert_modes` picks the expert's modes)
 
 The table shows the means over samples; `out/flow_quality.json` holds them with the settings and the machine.
 """
@@ -37,33 +38,18 @@ from tqdm import tqdm
 from crowdfm.data.dataset import ExpertDataset
 from crowdfm.data.store import OBSERVATION_FIELDS
 from crowdfm.errors import ConfigError, DataError
-from crowdfm.models.checkpoint import atomic_write
+from crowdfm.io import atomic_write
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.planning.guidance import GuidanceConfig
 from crowdfm.planning.selection import CostFunction, Scene
-from crowdfm.trajectory import DEFAULT_BASIS
+from crowdfm.trajectory import DEFAULT_BASIS, greedy_modes, mean_waypoint_distance
 
 PIPELINES = {"no guidance": "cfm-noguide", "guidance": "cfm", "guidance + projection": "crowdfm-cost"}
 """table row -> registered planner whose candidates it scores"""
 EXPERT = "expert (data)"
 METRICS = ("collision_free", "any_free", "best_of_k", "mean_to_expert", "pairwise", "modes")
-
-
-def mean_waypoint_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a (A, N, 2), b (B, N, 2) positions at the same times -> (A, B) mean over times of ||a_i(t) - b_j(t)||."""
-    return torch.linalg.vector_norm(a[:, None] - b[None], dim=-1).mean(dim=-1)
-
-
-def greedy_modes(distance: np.ndarray, radius: float) -> int:
-    """Number of modes of K trajectories given their (K, K) distances: in order, a trajectory opens a mode
-    when it is at least `radius` from every trajectory that opened one before it."""
-    opened: list[int] = []
-    for i in range(len(distance)):
-        if np.all(distance[i, opened] >= radius):
-            opened.append(i)
-    return len(opened)
 
 
 def candidate_metrics(coeffs: torch.Tensor, experts: torch.Tensor, cost: CostFunction, scene: Scene,
@@ -78,8 +64,8 @@ def candidate_metrics(coeffs: torch.Tensor, experts: torch.Tensor, cost: CostFun
     positions = DEFAULT_BASIS.positions_torch(coeffs.float())  # (K, N, 2)
     expert_positions = DEFAULT_BASIS.positions_torch(experts.float())  # (M, N, 2)
     free = cost.collision_free(coeffs.float(), scene)[0]  # (K,)
-    to_expert = mean_waypoint_distance(positions, expert_positions)  # (K, M)
-    pairs = mean_waypoint_distance(positions, positions)  # (K, K)
+    to_expert = mean_waypoint_distance(positions[:, None], expert_positions[None])  # (K, M)
+    pairs = mean_waypoint_distance(positions[:, None], positions[None])  # (K, K)
     k = len(coeffs)
     return {
         "collision_free": float(free.float().mean()),
@@ -87,7 +73,7 @@ def candidate_metrics(coeffs: torch.Tensor, experts: torch.Tensor, cost: CostFun
         "best_of_k": float(to_expert.min()),
         "mean_to_expert": float(to_expert.amin(dim=1).mean()),
         "pairwise": float(pairs.sum() / (k * (k - 1))) if k > 1 else 0.0,  # the diagonal is 0
-        "modes": float(greedy_modes(pairs.numpy(), mode_radius)),
+        "modes": float(len(greedy_modes(positions, mode_radius))),
     }
 
 

@@ -40,7 +40,7 @@ from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
 from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, Scene, free_first
 from crowdfm.robot import RobotSpec
-from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
+from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis, greedy_modes
 
 
 @dataclass(frozen=True)
@@ -207,14 +207,7 @@ class CEMPlanner:
         free = self.cost.collision_free(coeffs, out.scene)[0]
         idx = torch.nonzero(free).flatten()
         idx = idx[torch.argsort(J[idx], stable=True)]
-        positions = self.basis.positions_torch(coeffs[idx])  # (F, N, 2)
-        keep: list[int] = []
-        for i in range(len(idx)):
-            if all(torch.linalg.vector_norm(positions[i] - positions[k], dim=-1).mean() >= min_distance for k in keep):
-                keep.append(i)
-                if len(keep) == max_modes:
-                    break
-        chosen = idx[keep]
+        chosen = idx[greedy_modes(self.basis.positions_torch(coeffs[idx]), min_distance, max_modes)]
         return coeffs[chosen].numpy(), J[chosen].numpy(), residuals[chosen].numpy()
 
     # ----------------------------------------------------------------------------------------- internals
