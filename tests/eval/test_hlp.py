@@ -1,7 +1,9 @@
 """HLP: the distance and the planners' selection rule against plain references, a hand-made case with known
 answers, and `crowdfm hlp` end to end (a saved scorer, and leave-one-scene-out) on hand-made straight walkers."""
 
+import inspect
 import json
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,8 @@ from torch import nn
 
 from crowdfm.data.human import human_samples
 from crowdfm.errors import CheckpointError, ConfigError
-from crowdfm.eval.hlp import SELECTORS, choose, cost_and_free, hlp, hlp_distance, scene_hlp
+from crowdfm.eval import hlp as hlp_module
+from crowdfm.eval.hlp import SELECTORS, hlp, scene_hlp
 from crowdfm.models.checkpoint import save_model
 from crowdfm.models.flow import FlowModel
 from crowdfm.models.inputs import observation_batch
@@ -21,13 +24,16 @@ from crowdfm.models.scorer import Scorer
 from crowdfm.models.scorer_checkpoint import load_scorer_meta, save_scorer
 from crowdfm.observation import Observation
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
-from crowdfm.train.scorer import HUMAN, OBS_KEYS, CandidateSet, TrainScorerConfig, choosable, evaluate, fit_scorer
-from crowdfm.trajectory import DEFAULT_BASIS
+from crowdfm.planning.selection import CostConfig, choosable, free_first
+from crowdfm.train.candidates import HUMAN, OBS_KEYS, CandidateConfig, CandidateSet, cost_and_free, load_candidates, load_flow
+from crowdfm.train.scorer import TrainScorerConfig, evaluate, fit_scorer, train_scorer
+from crowdfm.trajectory import DEFAULT_BASIS, mean_waypoint_distance
 
 from tiny_configs import TINY_FLOW_ONE_LEVEL, TINY_SCORER
 
 TIMES = DEFAULT_BASIS.times  # (50,)
 K = 8
+FAST = CandidateConfig(planner=CrowdFMConfig(num_samples=K), stride=4)
 
 
 def write_walkers(path: Path, speeds, frames=np.arange(0, 310, 10)) -> Path:
@@ -73,20 +79,24 @@ def test_hlp_distance_matches_a_plain_loop(shape, seed):
     slow = np.zeros(shape)
     for idx in np.ndindex(*shape):
         slow[idx] = sum(np.hypot(*(paths[idx][t] - future[idx][t])) for t in range(50)) / 50
-    np.testing.assert_allclose(hlp_distance(paths, future), slow, rtol=1e-12)
+    np.testing.assert_allclose(mean_waypoint_distance(paths, future), slow, rtol=1e-12)
 
 
 @given(s=st.integers(1, 4), k=st.integers(1, 7), seed=st.integers(0, 2**31))
 @settings(max_examples=40, deadline=None)
-def test_choose_is_the_planners_rule(s, k, seed):
-    """crowdfm_planner: stable argsort by rank, then stable argsort by 'not collision-free'; take the first."""
+def test_choosable_is_the_mask_of_the_planners_rule(s, k, seed):
+    """The first of `free_first` (what hlp and the planners take) is the lowest rank, first index on ties, among
+    the `choosable` candidates: the collision-free ones, or all when none is (a plain loop); numpy and torch."""
     rng = np.random.default_rng(seed)
     rank = rng.integers(0, 3, (s, k)).astype(float)  # ties on purpose
     free = rng.random((s, k)) < 0.5
+    mask = choosable(free)
+    np.testing.assert_array_equal(choosable(torch.as_tensor(free)).numpy(), mask)
+    first = free_first(rank, free)[:, 0]
     for row in range(s):
-        order = torch.argsort(torch.as_tensor(rank[row]), stable=True)
-        order = order[torch.argsort((~torch.as_tensor(free[row])[order]).to(torch.int8), stable=True)]
-        assert choose(rank, free)[row] == int(order[0])
+        allowed = [j for j in range(k) if free[row, j]] or list(range(k))
+        assert mask[row].tolist() == [j in allowed for j in range(k)]
+        assert first[row] == min(allowed, key=lambda j: (rank[row, j], j))
 
 
 def hand_made_set() -> CandidateSet:
@@ -148,7 +158,7 @@ def test_hlp_with_a_checkpoint_on_straight_walkers(flow_dir, tmp_path):
     save_scorer(Scorer(TINY_SCORER), tmp_path / "scorer")
     out = tmp_path / "hlp"
     result = hlp(human=tuple(map(str, files)), out=str(out), checkpoint=str(tmp_path / "scorer"), flow=str(flow_dir),
-                 num_candidates=K, stride=4, progress=False)
+                 candidates=FAST, progress=False)
     assert json.loads((out / "hlp.json").read_text()) == result
     assert list(result["scenes"]) == ["eth", "zara"]
     for scene, path in zip(["eth", "zara"], files):
@@ -160,17 +170,44 @@ def test_hlp_with_a_checkpoint_on_straight_walkers(flow_dir, tmp_path):
     assert (out / "hlp.png").read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(CheckpointError, match="no_scorer_here"):
         hlp(human=(str(files[0]),), out=str(out), checkpoint=str(tmp_path / "no_scorer_here"), flow=str(flow_dir),
-            num_candidates=K, stride=4, progress=False)
+            candidates=FAST, progress=False)
     with pytest.raises(ConfigError, match="not both"):
         hlp(human=(str(files[0]),), out=str(out), checkpoint=str(tmp_path / "scorer"), leave_one_out=True)
+
+
+def test_the_cost_column_is_the_configured_planners_cost(flow_dir, tmp_path):
+    """Other cost weights in `candidates.planner`: the same cached candidates (no new cache folder), the cost
+    column is that cost function's choice (collision-free first), and hlp.json records the weights."""
+    files = (write_walkers(tmp_path / "biwi_eth_c.txt", (1.2, 0.8)), write_walkers(tmp_path / "crowds_zara_c.txt", (1.0,)))
+    torch.manual_seed(0)
+    save_scorer(Scorer(TINY_SCORER), tmp_path / "scorer")
+    common = dict(human=tuple(map(str, files)), checkpoint=str(tmp_path / "scorer"), flow=str(flow_dir),
+                  cache=str(tmp_path / "cache"), progress=False)
+    default = hlp(out=str(tmp_path / "a"), candidates=FAST, **common)
+    short = CandidateConfig(planner=CrowdFMConfig(num_samples=K, cost=CostConfig(desired_speed=0.2, w_goal=50.0)), stride=4)
+    result = hlp(out=str(tmp_path / "b"), candidates=short, **common)
+    assert len(list((tmp_path / "cache").iterdir())) == 2  # one per file: the cost does not change the candidates
+    assert result["settings"]["candidates"]["planner"]["cost"]["w_goal"] == 50.0
+    cands = load_candidates(common["human"], *load_flow(str(flow_dir)), short, tmp_path / "cache", progress=False)
+    J, free = cost_and_free(cands, short.planner.cost_function())
+    pick = free_first(J, free)[:, 0]
+    dist = mean_waypoint_distance(DEFAULT_BASIS.positions(cands.candidates), cands.future[:, None]) / cands.scale[:, None]
+    for scene in ("eth", "zara"):
+        rows = np.flatnonzero(cands.scene == scene)
+        assert result["scenes"][scene]["cost"] == pytest.approx(float(dist[rows, pick[rows]].mean()), rel=1e-6)
+        for column in ("scorer", "best_of_k", "constant_velocity"):  # the same candidates and scorer
+            assert result["scenes"][scene][column] == pytest.approx(default["scenes"][scene][column], rel=1e-6)
+    assert [result["scenes"][s]["cost"] for s in ("eth", "zara")] != [default["scenes"][s]["cost"] for s in ("eth", "zara")]
 
 
 def test_leave_one_out_never_trains_on_the_scene_it_reports(flow_dir, tmp_path):
     files = (write_walkers(tmp_path / "biwi_eth_b.txt", (1.2, 0.8)), write_walkers(tmp_path / "crowds_zara_b.txt", (1.0, 1.5)))
     out = tmp_path / "hlp"
-    result = hlp(human=tuple(map(str, files)), out=str(out), flow=str(flow_dir), leave_one_out=True, loo_steps=2,
-                 batch_size=4, num_candidates=K, stride=4, val_fraction=0.0, progress=False, model=TINY_SCORER,
-                 label_temperature=0.1, mirror=True, choose_free=True, freeze_encoder=True)
+    train = TrainScorerConfig(steps=2, batch_size=4, val_fraction=0.0, model=TINY_SCORER, label_temperature=0.1,
+                              mirror=True, choose_free=True, freeze_encoder=True)
+    result = hlp(human=tuple(map(str, files)), out=str(out), flow=str(flow_dir), leave_one_out=True, train=train,
+                 candidates=FAST, progress=False)
+    assert result["settings"]["training"]["steps"] == 2
     assert set(result["scenes"]) == {"eth", "zara"} and result["settings"]["scorer"] == "leave-one-out"
     for scene, other in (("eth", "zara"), ("zara", "eth")):
         meta = load_scorer_meta(out / "loo" / scene)
@@ -179,8 +216,8 @@ def test_leave_one_out_never_trains_on_the_scene_it_reports(flow_dir, tmp_path):
         assert {k: meta["training"][k] for k in keys} == dict(zip(keys, (2, 0.1, True, True, True)))
     assert len(list((out / "cache").iterdir())) == 2  # one candidate cache per file, shared by the folds
     with pytest.raises(ConfigError, match="at least two scenes"):
-        hlp(human=(str(files[0]),), out=str(out), flow=str(flow_dir), leave_one_out=True, num_candidates=K,
-            stride=4, progress=False)
+        hlp(human=(str(files[0]),), out=str(out), flow=str(flow_dir), leave_one_out=True, candidates=FAST,
+            progress=False)
 
 
 def test_cli_signature_parses():
@@ -188,3 +225,11 @@ def test_cli_signature_parses():
     with pytest.raises(SystemExit) as exit_info:
         tyro.cli(hlp, args=["--help"])
     assert exit_info.value.code == 0
+
+
+def test_hlp_and_train_scorer_take_the_same_config_dataclasses():
+    """One definition each: a field added to TrainScorerConfig or CandidateConfig is an option of both commands."""
+    for name, cls in (("train", TrainScorerConfig), ("candidates", CandidateConfig)):
+        assert typing.get_type_hints(hlp)[name] is cls and typing.get_type_hints(train_scorer)[name] is cls
+    assert hlp_module.LOO_TRAINING.steps == 1000  # the leave-one-out default, shorter than train-scorer's
+    assert inspect.signature(hlp).parameters["candidates"].default == inspect.signature(train_scorer).parameters["candidates"].default

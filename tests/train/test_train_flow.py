@@ -15,6 +15,7 @@ from crowdfm.models.unet import UNetConfig
 from crowdfm.observation import Observation
 from crowdfm.train import flow as train_module
 from crowdfm.train.flow import TrainFlowConfig, collate, fit_flow, train_flow
+from crowdfm.train.optim import OptimizerConfig
 from crowdfm.trajectory import DEFAULT_BASIS
 
 from tiny_configs import TINY_FLOW as TINY
@@ -62,7 +63,7 @@ def test_collate_picks_only_valid_modes_uniformly():
 
 def test_overfits_two_targets_and_samples_land_on_them(tmp_path):
     torch.set_num_threads(1)
-    config = TrainFlowConfig(steps=150, batch_size=32, lr=5e-3, warmup=20, ema_decay=0.98, val_every=50,
+    config = TrainFlowConfig(steps=150, batch_size=32, optim=OptimizerConfig(lr=5e-3, warmup=20), ema_decay=0.98, val_every=50,
                              ckpt_every=150, progress=False, model=TINY)
     result = fit_flow(TwoTargets(8), TwoTargets(4, seed=1), tmp_path, config)
     train = np.asarray(result.history["train"])
@@ -79,7 +80,7 @@ def test_overfits_two_targets_and_samples_land_on_them(tmp_path):
 
 
 def test_resume_after_a_kill_is_bit_identical(tmp_path, monkeypatch):
-    config = TrainFlowConfig(steps=12, batch_size=8, warmup=2, val_every=4, ckpt_every=6, progress=False, model=TINY, coupling="ot")
+    config = TrainFlowConfig(steps=12, batch_size=8, optim=OptimizerConfig(warmup=2), val_every=4, ckpt_every=6, progress=False, model=TINY, coupling="ot")
     whole = fit_flow(TwoTargets(6), TwoTargets(2, seed=1), tmp_path / "whole", config)
 
     real_save = train_module.save_model

@@ -17,22 +17,26 @@ from crowdfm.models.checkpoint import load_training_state, save_model
 from crowdfm.models.encoders import EncoderConfig
 from crowdfm.models.flow import FlowModel
 from crowdfm.models.inputs import observation_batch
-from crowdfm.models.scorer import ScorerConfig, closest_candidate
+from crowdfm.models.scorer import ScorerConfig, closest_candidate, path_distance
 from crowdfm.models.scorer_checkpoint import load_scorer, load_scorer_meta
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
+from crowdfm.planning.guidance import GuidanceConfig
+from crowdfm.planning.selection import CostConfig
+from crowdfm.train import candidates as candidates_module
 from crowdfm.train import scorer as train_module
-from crowdfm.train.scorer import (
-    HUMAN, OBS_KEYS, CandidateConfig, CandidateSet, TrainScorerConfig, candidate_planner, evaluate, fit_scorer,
-    generate_candidates, load_flow, path_distance, split_by_person, train_scorer,
+from crowdfm.train.candidates import (
+    HUMAN, OBS_KEYS, CandidateConfig, CandidateSet, candidate_planner, generate_candidates, load_flow,
 )
+from crowdfm.train.optim import OptimizerConfig
+from crowdfm.train.scorer import TrainScorerConfig, evaluate, fit_scorer, train_scorer
 from crowdfm.trajectory import DEFAULT_BASIS
 
 from tiny_configs import TINY_ENCODER as ENCODER, TINY_FLOW_ONE_LEVEL as TINY_FLOW, TINY_SCORER
 
 K = 8
-FAST = CandidateConfig(num_candidates=K, flow_steps=2, stride=3)
+FAST = CandidateConfig(planner=CrowdFMConfig(num_samples=K, steps=2), stride=3)
 
 
 def write_tracks(path: Path, people: dict) -> Path:
@@ -105,8 +109,10 @@ def test_label_is_the_argmin_of_the_path_distance(b, k, seed):
 
 # ---------------------------------------------------------------------------------------------- candidates
 def test_candidate_config_validation_and_world_scale():
-    with pytest.raises(ConfigError, match="num_candidates"):
-        CandidateConfig(num_candidates=0)
+    with pytest.raises(ConfigError, match="stride"):
+        CandidateConfig(stride=0)
+    with pytest.raises(ConfigError, match="planner.checkpoint"):  # the flow is --flow, never silently another
+        CandidateConfig(planner=CrowdFMConfig(checkpoint="runs/flow"))
     with pytest.raises(ConfigError, match="speed_reference"):
         CandidateConfig(speed_reference=float("nan"))
     with pytest.raises(ConfigError, match="scale_range"):
@@ -176,7 +182,7 @@ def test_candidates_are_the_planners(flow, flow_dir, tmp_path):
     noise seed: the whole planner runs in the scaled world."""
     path = walkers(tmp_path / "w.txt", speeds=(1.4,))
     s = next(iter(human_samples(path, config=HUMAN)))
-    config = CandidateConfig(num_candidates=K, flow_steps=3)
+    config = CandidateConfig(planner=CrowdFMConfig(num_samples=K, steps=3))
     scaled = s.observation.scaled(config.scale(np.linalg.norm(s.observation.velocity)))
     assert np.linalg.norm(scaled.velocity) == pytest.approx(1.0, rel=1e-5)
     xi, residual, _ = candidate_planner(flow[0], config).candidates(scaled.sanitized(), torch.Generator().manual_seed(3))
@@ -197,8 +203,8 @@ def test_generation_caches_resumes_and_does_not_depend_on_chunking(flow, tmp_pat
     np.testing.assert_allclose(starts, 0.0, atol=1e-4)
 
     # killed after the first chunk of 4: the rerun finishes from there and matches the uninterrupted run
-    monkeypatch.setattr(train_module, "CHUNK", 4)
-    real_chunk, calls = train_module._chunk, []
+    monkeypatch.setattr(candidates_module, "CHUNK", 4)
+    real_chunk, calls = candidates_module._chunk, []
 
     def dies_on_second(*args):
         calls.append(args[2])  # index of the chunk's first sample
@@ -206,21 +212,26 @@ def test_generation_caches_resumes_and_does_not_depend_on_chunking(flow, tmp_pat
             raise KeyboardInterrupt
         return real_chunk(*args)
 
-    monkeypatch.setattr(train_module, "_chunk", dies_on_second)
+    monkeypatch.setattr(candidates_module, "_chunk", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
         generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
-    monkeypatch.setattr(train_module, "_chunk", real_chunk)
+    monkeypatch.setattr(candidates_module, "_chunk", real_chunk)
     resumed = generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
     for key, value in whole.arrays().items():
         np.testing.assert_array_equal(resumed.arrays()[key], value, err_msg=key)
 
-    # a complete cache is read back without touching the flow; other settings get another folder
-    monkeypatch.setattr(train_module, "candidate_planner", lambda *a: pytest.fail("the cache was not used"))
+    # a complete cache is read back without touching the flow, also under other cost weights, selector or
+    # scorer (they do not change the candidates); settings that do get another folder
+    monkeypatch.setattr(candidates_module, "candidate_planner", lambda *a: pytest.fail("the cache was not used"))
     again = generate_candidates(path, *flow, FAST, tmp_path / "killed", progress=False)
     np.testing.assert_array_equal(again.candidates, whole.candidates)
+    selection_only = replace(FAST.planner, cost=CostConfig(w_goal=9.0), selector="scorer", scorer_checkpoint="x")
+    generate_candidates(path, *flow, replace(FAST, planner=selection_only), tmp_path / "killed", progress=False)
     monkeypatch.undo()
-    generate_candidates(path, *flow, CandidateConfig(num_candidates=K, flow_steps=2, stride=4), tmp_path / "killed", progress=False)
-    assert len(list((tmp_path / "killed").iterdir())) == 2
+    generate_candidates(path, *flow, replace(FAST, stride=4), tmp_path / "killed", progress=False)
+    guided = replace(FAST, planner=replace(FAST.planner, guidance=GuidanceConfig(scale=10.0)))
+    generate_candidates(path, *flow, guided, tmp_path / "killed", progress=False)
+    assert len(list((tmp_path / "killed").iterdir())) == 3
 
 
 def test_a_faster_person_is_matched_by_a_smaller_world_and_no_sample_file_gives_none(flow, tmp_path):
@@ -245,19 +256,23 @@ def test_a_corrupt_cache_chunk_is_an_error_naming_it(flow, tmp_path):
 def test_split_by_person_keeps_each_person_on_one_side():
     cands = synthetic_set(400)
     cands.ped_id[:] = np.arange(400) // 4  # 100 people, 4 samples each
-    train, val = split_by_person(cands, 0.2)
+    train, val = cands.split_by_person(0.2)
     assert len(train) + len(val) == 400
     assert not set(train.ped_id.tolist()) & set(val.ped_id.tolist())
     assert 0.08 < len(val) / 400 < 0.35
-    assert split_by_person(cands, 0.0)[1] is None
+    assert cands.split_by_person(0.0)[1] is None
+    with pytest.raises(ConfigError, match="val_fraction"):
+        cands.split_by_person(1.0)
+    with pytest.raises(ConfigError, match="TrainScorerConfig.val_fraction"):
+        TrainScorerConfig(val_fraction=-0.1)
 
 
 # ---------------------------------------------------------------------------------------------- training
 def test_learns_to_pick_the_candidate_the_person_follows(tmp_path):
     torch.set_num_threads(1)
-    config = TrainScorerConfig(steps=120, batch_size=32, lr=3e-3, warmup=10, val_every=60, ckpt_every=120,
-                               init_from_flow=False, progress=False, model=TINY_SCORER)
-    result = fit_scorer(synthetic_set(256), synthetic_set(64, seed=1), tmp_path, config)
+    config = TrainScorerConfig(steps=120, batch_size=32, optim=OptimizerConfig(lr=3e-3, warmup=10), val_every=60,
+                               ckpt_every=120, init_from_flow=False, model=TINY_SCORER)
+    result = fit_scorer(synthetic_set(256), synthetic_set(64, seed=1), tmp_path, config, progress=False)
     first, last = result.history["val"][0], result.history["val"][-1]
     assert [v["step"] for v in result.history["val"]] == [60, 120]
     assert last["accuracy"] > 0.6 > 1 / K  # chance is 1/8
@@ -268,32 +283,32 @@ def test_learns_to_pick_the_candidate_the_person_follows(tmp_path):
 
 
 def test_resume_after_a_kill_is_bit_identical(tmp_path, monkeypatch):
-    config = TrainScorerConfig(steps=10, batch_size=8, warmup=2, val_every=5, ckpt_every=4, init_from_flow=False,
-                               progress=False, model=TINY_SCORER)
+    config = TrainScorerConfig(steps=10, batch_size=8, optim=OptimizerConfig(lr=3e-4, warmup=2), val_every=5,
+                               ckpt_every=4, init_from_flow=False, model=TINY_SCORER)
     train, val = synthetic_set(24), synthetic_set(8, seed=1)
-    whole = fit_scorer(train, val, tmp_path / "whole", config)
+    whole = fit_scorer(train, val, tmp_path / "whole", config, progress=False)
 
     real_save = train_module.save_scorer
     monkeypatch.setattr(train_module, "save_scorer", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt()))
     with pytest.raises(KeyboardInterrupt):  # dies right after the first training state (step 4) is on disk
-        fit_scorer(train, val, tmp_path / "killed", config)
+        fit_scorer(train, val, tmp_path / "killed", config, progress=False)
     monkeypatch.setattr(train_module, "save_scorer", real_save)
     assert load_training_state(tmp_path / "killed")["step"] == 4
     real_clip, updates = torch.nn.utils.clip_grad_norm_, []
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda *a, **kw: updates.append(1) or real_clip(*a, **kw))
-    resumed = fit_scorer(train, val, tmp_path / "killed", config)
+    resumed = fit_scorer(train, val, tmp_path / "killed", config, progress=False)
     assert len(updates) == 6  # it went on from step 4, it did not start over
     assert resumed.history == whole.history
     for name, value in whole.scorer.state_dict().items():
         assert torch.equal(value, resumed.scorer.state_dict()[name]), name
     other = TrainScorerConfig(**{**config.__dict__, "model": ScorerConfig(encoder=ENCODER, d_model=32, num_layers=1)})
     with pytest.raises(CheckpointError, match="d_model is 16, expected 32"):  # another model refuses to resume
-        fit_scorer(train, val, tmp_path / "killed", other)
+        fit_scorer(train, val, tmp_path / "killed", other, progress=False)
 
 
 def test_init_from_flow_copies_the_encoder_and_checks_it_matches(flow):
     model = flow[0]
-    config = TrainScorerConfig(steps=1, progress=False, model=TINY_SCORER)
+    config = TrainScorerConfig(steps=1, model=TINY_SCORER)
     scorer = train_module._init_scorer(config, synthetic_set(4), model)
     for name, value in model.encoder.state_dict().items():
         assert torch.equal(scorer.encoder.state_dict()[name], value), name
@@ -307,12 +322,13 @@ def test_init_from_flow_copies_the_encoder_and_checks_it_matches(flow):
 
 def test_freeze_encoder_keeps_the_flows_encoder(flow, tmp_path):
     """freeze_encoder: the context encoder stays the flow's, bit for bit; the scorer's own layers learn."""
-    config = TrainScorerConfig(steps=6, batch_size=8, warmup=1, val_every=3, ckpt_every=3, progress=False,
-                               freeze_encoder=True, model=replace(TINY_SCORER, encoder=flow[0].config.encoder))
+    config = TrainScorerConfig(steps=6, batch_size=8, optim=OptimizerConfig(lr=3e-4, warmup=1), val_every=3,
+                               ckpt_every=3, freeze_encoder=True, model=replace(TINY_SCORER, encoder=flow[0].config.encoder))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)  # the weights fit_scorer starts from
         start = train_module._init_scorer(config, synthetic_set(24), flow[0])
-    trained = fit_scorer(synthetic_set(24), synthetic_set(8, seed=1), tmp_path / "s", config, flow[0]).scorer
+    trained = fit_scorer(synthetic_set(24), synthetic_set(8, seed=1), tmp_path / "s", config, flow[0],
+                         progress=False).scorer
     for name, value in flow[0].encoder.state_dict().items():
         assert torch.equal(trained.encoder.state_dict()[name], value), name
     assert not torch.equal(trained.modality, start.modality)  # the scorer's own layers moved
@@ -323,14 +339,18 @@ def test_train_scorer_entry_point_writes_outputs(flow_dir, tmp_path):
     eth = walkers(tmp_path / "biwi_eth_toy.txt")
     zara = walkers(tmp_path / "crowds_zara_toy.txt", speeds=(1.0, 1.4))
     out = tmp_path / "run"
-    result = train_scorer(human=(str(eth), str(zara)), out=str(out), flow=str(flow_dir), steps=4, batch_size=4,
-                          warmup=1, num_candidates=K, stride=3, exclude_scene="zara", val_fraction=0.4, val_every=2,
-                          ckpt_every=2, progress=False, model=TINY_SCORER)
+    training = TrainScorerConfig(steps=4, batch_size=4, optim=OptimizerConfig(lr=3e-4, warmup=1), val_fraction=0.4,
+                                 val_every=2, ckpt_every=2, model=TINY_SCORER)
+    candidates = CandidateConfig(planner=CrowdFMConfig(num_samples=K), stride=3)
+    result = train_scorer(human=(str(eth), str(zara)), out=str(out), flow=str(flow_dir), exclude_scene="zara",
+                          train=training, candidates=candidates, progress=False)
     names = {p.name for p in out.iterdir()}
     assert {"model.safetensors", "config.json", "training_state.pt", "history.json", "curves.png", "cache"} <= names
     assert [p.name.split("-")[0] for p in (out / "cache").iterdir()] == ["biwi_eth_toy"]  # zara left out
     meta = load_scorer_meta(out)
     assert meta["scenes"] == ["eth"] and meta["files"] == ["biwi_eth_toy"]
+    assert meta["training"]["optim"] == {"lr": 3e-4, "weight_decay": 1e-4, "warmup": 1, "grad_clip": 1.0}
+    assert meta["training"]["val_fraction"] == 0.4 and meta["candidates"]["planner"]["num_samples"] == K
     loaded = load_scorer(out, expected=TINY_SCORER)
     for name, value in result.scorer.state_dict().items():
         assert torch.equal(value, loaded.state_dict()[name]), name
@@ -342,7 +362,7 @@ def test_train_scorer_entry_point_writes_outputs(flow_dir, tmp_path):
         train_scorer(human=(str(eth),), out=str(out), flow=str(tmp_path / "no_flow_here"))
     with pytest.raises(DataError, match="no human samples"):
         train_scorer(human=(str(walkers(tmp_path / "still.txt", speeds=(0.05,))),), out=str(tmp_path / "x"),
-                     flow=str(flow_dir), num_candidates=K, progress=False)
+                     flow=str(flow_dir), candidates=candidates, progress=False)
 
 
 def test_cli_signature_parses():
@@ -350,3 +370,22 @@ def test_cli_signature_parses():
     with pytest.raises(SystemExit) as exit_info:
         tyro.cli(train_scorer, args=["--help"])
     assert exit_info.value.code == 0
+
+
+def test_the_command_hands_its_flags_to_the_config_dataclasses(monkeypatch):
+    """`--train.*` and `--candidates.*` are the fields of TrainScorerConfig and CandidateConfig (nested ones
+    too): what the command line sets is what the loop and the candidate generation get."""
+    tyro = pytest.importorskip("tyro")
+    seen = {}
+    monkeypatch.setattr(train_module, "load_flow", lambda flow: (None, "fingerprint"))
+    monkeypatch.setattr(train_module, "load_candidates",
+                        lambda files, flow, fp, config, cache, progress: seen.setdefault("candidates", config) and synthetic_set(40))
+    monkeypatch.setattr(train_module, "fit_scorer", lambda train, val, out, config, *a, **kw: seen.setdefault("train", config))
+    tyro.cli(train_scorer, args=["--human", "biwi_eth.txt", "--out", "unused", "--train.steps", "7",
+                                 "--train.optim.lr", "0.01", "--train.optim.grad-clip", "0.5", "--train.eval-batch", "16",
+                                 "--train.model.d-model", "32", "--candidates.stride", "2",
+                                 "--candidates.planner.num-samples", "8", "--candidates.planner.cost.w-goal", "3.5"])
+    train, candidates = seen["train"], seen["candidates"]
+    assert (train.steps, train.optim.lr, train.optim.grad_clip, train.eval_batch, train.model.d_model) == (7, 0.01, 0.5, 16, 32)
+    assert train.optim.warmup == TrainScorerConfig().optim.warmup  # the rest keeps the defaults
+    assert (candidates.stride, candidates.planner.num_samples, candidates.planner.cost.w_goal) == (2, 8, 3.5)

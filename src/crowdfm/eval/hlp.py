@@ -7,19 +7,20 @@ a chosen trajectory P_c and what the person did, P_h; lower is more human-like. 
 location, `crowdfm.data.human.scene_name`) we report the mean over its samples of:
 
     scorer             the learned scorer's choice
-    cost               the cost function's choice: J of the `crowdfm` planners' configuration (as `crowdfm-cost`)
+    cost               the cost function's choice: J of the planner configuration `candidates.planner` (default:
+                       `crowdfm-cost`'s), the one that made the candidates
     constant_velocity  the person's current velocity extrapolated over the horizon (no candidates)
     best_of_k          the candidate closest to the person: the floor any selector of these candidates reaches
 
-Scorer and cost choose as the `crowdfm` planners do: collision-free candidates first (against every point and
-pedestrian predicted at constant velocity, by the planners' safety model `CrowdFMConfig().safety`), then by
-score. Candidates, the cost function and the scorer all work in each sample's speed-scaled world, in which the
-person walks at the robot's speed (`crowdfm.train.scorer`, "Human speed"): the cost function is the planner's,
+Scorer and cost choose as the `crowdfm` planners do (`crowdfm.planning.selection.free_first`): collision-free
+candidates first (against every point and pedestrian predicted at constant velocity, by that planner's safety
+model), then by score. Candidates, the cost function and the scorer all work in each sample's speed-scaled world,
+in which the person walks at the robot's speed (`crowdfm.train.candidates`, "Human speed"): the cost function is the planner's,
 unchanged, and so is its reference speed there. Every selector picks from the same cached candidate sets (the
 flow, guidance and projection), so the comparison is fair; distances are reported in metres of the real world.
 
-Scorer: `--leave-one-out` trains one scorer per scene on the other scenes (in OUT/loo/SCENE, with `loo_steps`
-steps) and measures it on that scene only, never tuning on the scene reported. Otherwise `--checkpoint DIR`,
+Scorer: `--leave-one-out` trains one scorer per scene on the other scenes (in OUT/loo/SCENE, with the settings
+`--train.*`, 1000 steps by default) and measures it on that scene only, never tuning on the scene reported. Otherwise `--checkpoint DIR`,
 or the shipped scorer (trained on every scene in ../shared/data/human/, so only new files are a fair test).
 
 Writes OUT/hlp.json {"scenes": {NAME: {"samples": n, "scorer": m, "cost": m, "constant_velocity": m,
@@ -29,7 +30,6 @@ ETH) and Lerner et al. (2007, UCY) with any result on these data.
 
 from __future__ import annotations
 
-import copy
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -38,30 +38,18 @@ import numpy as np
 import torch
 
 from crowdfm.errors import CheckpointError, ConfigError
-from crowdfm.models.checkpoint import WEIGHTS_FILE, atomic_write
-from crowdfm.models.scorer import Scorer, ScorerConfig
+from crowdfm.io import atomic_write
+from crowdfm.models.checkpoint import WEIGHTS_FILE
+from crowdfm.models.scorer import Scorer
 from crowdfm.models.scorer_checkpoint import load_scorer
 from crowdfm.paths import WEIGHTS_DIR
-from crowdfm.planning.crowdfm_planner import CrowdFMConfig
-from crowdfm.train.scorer import (
-    CandidateConfig, CandidateSet, TrainScorerConfig, choosable, cost_and_free, fit_scorer, load_candidates, load_flow,
-    split_by_person,
-)
-from crowdfm.trajectory import DEFAULT_BASIS
+from crowdfm.planning.selection import free_first
+from crowdfm.train.candidates import CandidateConfig, CandidateSet, cost_and_free, load_candidates, load_flow
+from crowdfm.train.scorer import TrainScorerConfig, fit_scorer
+from crowdfm.trajectory import DEFAULT_BASIS, mean_waypoint_distance
 
 SELECTORS = ("scorer", "cost", "constant_velocity", "best_of_k")
 """the columns of a scene's row, in the bar chart's order"""
-
-
-def hlp_distance(paths: np.ndarray, future: np.ndarray) -> np.ndarray:
-    """HLP of paths (..., N, 2) against the human future (..., N, 2) (broadcast) -> (...) metres."""
-    return np.linalg.norm(paths - future, axis=-1).mean(axis=-1)
-
-
-def choose(rank: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """The planners' rule: the lowest rank among the collision-free candidates, or among all when none is.
-    rank (S, K) (lower is better), free (S, K) bool -> (S,) index; ties go to the first index."""
-    return np.where(choosable(free), rank, np.inf).argmin(axis=1)
 
 
 @torch.no_grad()
@@ -78,19 +66,25 @@ def scorer_logits(scorer: Scorer, cands: CandidateSet, batch_size: int = 128) ->
 def scene_hlp(cands: CandidateSet, scorer: Scorer, J: np.ndarray) -> dict:
     """One scene's row: samples and the mean HLP of each selector (see the module docstring); J (S, K) the cost
     function and `cands.free` the collision-free candidates (`cost_and_free`)."""
-    dist = np.concatenate([hlp_distance(DEFAULT_BASIS.positions(cands.candidates[i:i + 256]), cands.future[i:i + 256, None])
+    dist = np.concatenate([mean_waypoint_distance(DEFAULT_BASIS.positions(cands.candidates[i:i + 256]),
+                                                  cands.future[i:i + 256, None])
                            for i in range(0, len(cands), 256)])  # (S, K), in slices: paths are (S, K, N, 2)
     dist = dist / cands.scale[:, None]  # the cache holds scaled worlds: metres of the real one
-    picks = {"scorer": choose(-scorer_logits(scorer, cands), cands.free), "cost": choose(J, cands.free)}
+    ranks = {"scorer": -scorer_logits(scorer, cands), "cost": J}  # (S, K) each, lower is better
+    picks = {name: free_first(rank, cands.free)[:, 0] for name, rank in ranks.items()}  # the planners' rule
     rows = np.arange(len(cands))
     constant = cands.observation["velocity"][:, None, :] * DEFAULT_BASIS.times[:, None]  # (S, N, 2)
     return {
         "samples": len(cands),
         "scorer": float(dist[rows, picks["scorer"]].mean()),
         "cost": float(dist[rows, picks["cost"]].mean()),
-        "constant_velocity": float((hlp_distance(constant, cands.future) / cands.scale).mean()),
+        "constant_velocity": float((mean_waypoint_distance(constant, cands.future) / cands.scale).mean()),
         "best_of_k": float(dist.min(axis=1).mean()),
     }
+
+
+LOO_TRAINING = TrainScorerConfig(steps=1000, val_every=250, ckpt_every=500)
+"""the leave-one-out scorers' training (`train-scorer`'s defaults, shorter)"""
 
 
 def hlp(
@@ -100,22 +94,9 @@ def hlp(
     flow: str | None = None,
     cache: str | None = None,
     leave_one_out: bool = False,
-    loo_steps: int = 1000,
-    batch_size: int = 32,
-    lr: float = 3e-4,
-    lam: float = 0.1,
-    label_temperature: float = 0.1,
-    mirror: bool = False,
-    choose_free: bool = False,
-    freeze_encoder: bool = False,
-    num_candidates: int = 64,
-    stride: int = 5,
-    min_speed: float = 0.2,
-    speed_reference: float = 1.0,
-    val_fraction: float = 0.1,
-    seed: int = 0,
+    train: TrainScorerConfig = LOO_TRAINING,
+    candidates: CandidateConfig = CandidateConfig(),
     progress: bool = True,
-    model: ScorerConfig = ScorerConfig(),
 ) -> dict:
     """Human-likeness (HLP) of the scorer, the cost function, constant velocity and the best of K, per scene.
 
@@ -126,46 +107,29 @@ def hlp(
         flow: flow checkpoint folder that makes the candidates (default: the shipped one).
         cache: candidate cache folder (default: OUT/cache), shared with train-scorer when pointed at its cache.
         leave_one_out: per scene, train a scorer on the other scenes and measure it on this one.
-        loo_steps: training steps of each leave-one-out scorer.
-        batch_size: leave-one-out training batch size.
-        lr: leave-one-out peak learning rate.
-        lam: leave-one-out weight of the optimizer cost in the loss.
-        label_temperature: leave-one-out label temperature (0: hard labels; see `crowdfm train-scorer`).
-        mirror: leave-one-out: also train on every sample's mirror image.
-        choose_free: leave-one-out: learn the choice among the collision-free candidates (see train-scorer).
-        freeze_encoder: leave-one-out: keep the context encoder borrowed from the flow fixed.
-        num_candidates: K, candidates per sample.
-        stride: keep every stride-th frame step of each file.
-        min_speed: leave out people slower than this over the horizon (m/s).
-        speed_reference: each sample is made in a world scaled so that the person walks at this speed (m/s).
-        val_fraction: leave-one-out: fraction of the training scenes' people held out for validation.
-        seed: seed of the candidates' noise and of the leave-one-out training.
+        train: leave-one-out: each scorer's training, as `crowdfm train-scorer --train.*` (val_fraction of the
+            training scenes' people held out for validation).
+        candidates: how the candidates are made, and the cost function of the "cost" column: the crowdfm
+            planner (default: crowdfm-cost's) and the human samples (stride, speeds), as `crowdfm train-scorer`.
         progress: show progress bars.
-        model: leave-one-out scorer architecture.
     """
     if leave_one_out and checkpoint is not None:
         raise ConfigError("pass either --checkpoint or --leave-one-out, not both")
     out_dir = Path(out)
     flow_model, fingerprint = load_flow(flow)
-    candidates = CandidateConfig(num_candidates=num_candidates, stride=stride, min_speed=min_speed,
-                                 speed_reference=speed_reference, seed=seed)
     cands = load_candidates(tuple(human), flow_model, fingerprint, candidates, cache or out_dir / "cache", progress)
     scenes = list(dict.fromkeys(cands.scene.tolist()))  # in file order
-    J, cands.free = cost_and_free(cands, CrowdFMConfig().cost_function())
+    J, cands.free = cost_and_free(cands, candidates.planner.cost_function())  # the planner's cost and safety
     table = {}
     if leave_one_out:
         if len(scenes) < 2:
             raise ConfigError(f"leave-one-out needs files of at least two scenes, got only {scenes}")
-        config = TrainScorerConfig(steps=loo_steps, batch_size=batch_size, lr=lr, lam=lam, label_temperature=label_temperature,
-                                   mirror=mirror, choose_free=choose_free, freeze_encoder=freeze_encoder,
-                                   progress=progress, seed=seed,
-                                   val_every=max(1, loo_steps // 4), ckpt_every=max(1, loo_steps // 2),
-                                   model=copy.deepcopy(model))
         for scene in scenes:
             held_out = cands.scene == scene
-            train, val = split_by_person(cands.subset(~held_out), val_fraction)
-            meta = {"flow": fingerprint, "scenes": sorted(set(train.scene.tolist())), "held_out": scene}
-            scorer = fit_scorer(train, val, out_dir / "loo" / scene, config, flow_model, meta=meta).scorer
+            train_set, val_set = cands.subset(~held_out).split_by_person(train.val_fraction)
+            meta = {"flow": fingerprint, "scenes": sorted(set(train_set.scene.tolist())), "held_out": scene}
+            scorer = fit_scorer(train_set, val_set, out_dir / "loo" / scene, train, flow_model, meta=meta,
+                                progress=progress).scorer
             table[scene] = scene_hlp(cands.subset(held_out), scorer, J[held_out])
     else:
         directory = Path(checkpoint) if checkpoint else WEIGHTS_DIR / "scorer"
@@ -180,6 +144,7 @@ def hlp(
     result = {"scenes": table, "settings": {
         "flow": fingerprint, "scorer": "leave-one-out" if leave_one_out else str(checkpoint or WEIGHTS_DIR / "scorer"),
         "files": [Path(p).stem for p in human], "candidates": asdict(candidates),
+        **({"training": asdict(train)} if leave_one_out else {}),
         "selection": "collision-free first, then by score (as the crowdfm planners)"}}
     result = json.loads(json.dumps(result))  # what hlp.json holds (tuples as lists)
     atomic_write(out_dir / "hlp.json", lambda p: p.write_text(json.dumps(result, indent=2) + "\n"))

@@ -35,6 +35,7 @@ from torch import nn
 from crowdfm.errors import ConfigError, CrowdFMError
 from crowdfm.models.encoders import ContextEncoder, EncoderConfig, mlp, transformer
 from crowdfm.models.normalizer import Normalizer
+from crowdfm.trajectory import mean_waypoint_distance
 
 
 @dataclass
@@ -181,7 +182,7 @@ def path_distance(paths: torch.Tensor, expert_path: torch.Tensor,
     if paths.ndim != 4 or expert_path.shape != (paths.shape[0], *paths.shape[2:]):
         raise CrowdFMError(f"candidate_paths (B, K, N, 2) and expert_path (B, N, 2) disagree: "
                            f"{tuple(paths.shape)} vs {tuple(expert_path.shape)}")
-    dist = (paths - expert_path[:, None]).norm(dim=-1).mean(dim=-1)  # (B, K)
+    dist = mean_waypoint_distance(paths, expert_path[:, None])  # (B, K)
     return dist if candidates_mask is None else dist.masked_fill(~candidates_mask, float("inf"))
 
 

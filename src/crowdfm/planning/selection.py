@@ -168,6 +168,15 @@ def free_first(rank, free):
     return torch.gather(order, -1, torch.argsort(blocked, dim=-1, stable=True))
 
 
+def choosable(free):
+    """The same rule as a mask (..., K): what `free_first` chooses among, the collision-free candidates, or all of
+    them when none is (its first is the lowest rank where this is True). free (..., K) bool; torch or numpy in,
+    the same out."""
+    if isinstance(free, np.ndarray):
+        return free | ~free.any(axis=-1, keepdims=True)
+    return free | ~free.any(dim=-1, keepdim=True)
+
+
 # ---------------------------------------------------------------------------------------------- cost function
 @dataclass(frozen=True)
 class CostConfig:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from crowdfm.io import atomic_write
 from crowdfm.models.checkpoint import check_config, load_training_state, save_model, save_training_state
 from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss
 from crowdfm.models.inputs import INPUT_KEYS, inputs_from_dict
+from crowdfm.train.optim import OptimizerConfig, make_optimizer
 
 
 @dataclass
@@ -43,14 +43,8 @@ class TrainFlowConfig:
     """total optimisation steps"""
     batch_size: int = 256
     """samples per step (drawn with replacement)"""
-    lr: float = 1e-3
-    """peak AdamW learning rate"""
-    weight_decay: float = 1e-4
-    """AdamW weight decay"""
-    warmup: int = 500
-    """linear learning-rate warm-up steps before the cosine decay"""
-    grad_clip: float = 1.0
-    """clip the gradient norm to this value"""
+    optim: OptimizerConfig = field(default_factory=OptimizerConfig)
+    """AdamW, warm-up and cosine decay, gradient clipping (`crowdfm.train.optim`)"""
     ema: bool = True
     """keep an exponential moving average of the weights and export it"""
     ema_decay: float = 0.999
@@ -77,13 +71,8 @@ class TrainFlowConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
-        if not (isinstance(self.warmup, int) and self.warmup >= 0):
-            raise ConfigError(f"warmup must be an integer >= 0, got {self.warmup!r}")
-        for name in ("lr", "grad_clip"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ConfigError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if not self.weight_decay >= 0:
-            raise ConfigError(f"weight_decay must be >= 0, got {self.weight_decay!r}")
+        if not isinstance(self.optim, OptimizerConfig):
+            raise ConfigError(f"optim must be an OptimizerConfig, got {self.optim!r}")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.coupling not in COUPLINGS:
@@ -139,7 +128,7 @@ def train_flow(
         model: the model architecture.
     """
     config = TrainFlowConfig(
-        steps=steps, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup=warmup, ema=ema,
+        steps=steps, batch_size=batch_size, optim=OptimizerConfig(lr=lr, weight_decay=weight_decay, warmup=warmup), ema=ema,
         ema_decay=ema_decay, seed=seed, coupling=coupling, val_every=val_every, ckpt_every=ckpt_every,
         progress=progress, model=copy.deepcopy(model),
     )
@@ -211,8 +200,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         model = FlowModel(config.model)
     rng = np.random.default_rng(config.seed)
     noise = torch.Generator().manual_seed(config.seed)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, foreach=True)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, config))
+    optimizer, schedule = make_optimizer(model.parameters(), config.optim, config.steps)
     ema = EMA(model, config.ema_decay) if config.ema else None
     history: dict = {"train": [], "val": []}
     step = 0
@@ -257,7 +245,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         loss = cfm_loss(model, batch, noise, config.coupling)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
         optimizer.step()
         schedule.step()
         if ema is not None:
@@ -274,13 +262,6 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
     if state is not None and state["step"] >= config.steps:
         save_model(exported(), out)  # a finished run: make sure the export is there
     return TrainResult(exported().eval(), history, out)
-
-
-def _lr_factor(step: int, config: TrainFlowConfig) -> float:
-    if step < config.warmup:
-        return (step + 1) / config.warmup
-    progress = (step - config.warmup) / max(1, config.steps - config.warmup)
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
 @torch.no_grad()
