@@ -16,7 +16,8 @@ from scipy import ndimage
 
 from crowdfm.errors import ScenarioError
 from crowdfm.paths import shared_subdir
-from crowdfm.sim.scenario import AgentCluster, Scenario, Waypoint, compute_bounds, finish_scenario
+from crowdfm.sim.built import built_scenario, check_agents
+from crowdfm.sim.scenario import AgentCluster, Scenario, Waypoint
 
 CELL = 0.15
 """BARN grid cell size, m"""
@@ -64,8 +65,7 @@ def _runs(edges: np.ndarray):
 
 def barn_scenario(index: int, agents: int = 10, seed: int = 0, start=None, goal=None) -> Scenario:
     """BARN world `index` with `agents` pedestrians walking between seeded waypoints in its free space."""
-    if isinstance(agents, bool) or not isinstance(agents, (int, np.integer)) or agents < 0:
-        raise ScenarioError(f"agents must be a non-negative integer, got {agents!r}")
+    check_agents(agents)
     occupied = load_barn_grid(index)
     rows, cols = occupied.shape
     width, height = cols * CELL, rows * CELL
@@ -74,23 +74,10 @@ def barn_scenario(index: int, agents: int = 10, seed: int = 0, start=None, goal=
     walls = np.concatenate([grid_outline(occupied), np.asarray(side_walls)])
     rng = np.random.default_rng(seed)
     waypoints, clusters = _crowd(occupied, agents, rng)
-    scenario = Scenario(
-        name=f"barn_{index}",
-        walls=walls,
-        waypoints=waypoints,
-        queues={},
-        agents=clusters,
-        start=None,
-        goal=None,
-        bounds=compute_bounds(walls, []),
-        source=f"BARN world {index} ({GRID_FILE}), crowd seed {seed}",
-    )
     mid = height / 2
-    return finish_scenario(
-        scenario,
-        start=start if start is not None else (-MARGIN * 0.75, mid),
-        goal=goal if goal is not None else (width + MARGIN * 0.75, mid),
-    )
+    return built_scenario(f"barn_{index}", walls, waypoints, clusters, f"BARN world {index} ({GRID_FILE}), crowd seed {seed}",
+                          start=start if start is not None else (-MARGIN * 0.75, mid),
+                          goal=goal if goal is not None else (width + MARGIN * 0.75, mid))
 
 
 def _crowd(occupied: np.ndarray, agents: int, rng: np.random.Generator):

@@ -14,15 +14,8 @@ import numpy as np
 from scipy import ndimage
 
 from crowdfm.errors import ScenarioError
-from crowdfm.sim.scenario import (
-    ROBOT_RADIUS,
-    AgentCluster,
-    Scenario,
-    Waypoint,
-    compute_bounds,
-    finish_scenario,
-    nearest_walls,
-)
+from crowdfm.sim.built import built_scenario, check_agents
+from crowdfm.sim.scenario import ROBOT_RADIUS, AgentCluster, Scenario, Waypoint, nearest_walls
 
 KINDS = ("open", "corridor", "rooms", "random_walls")
 GRID = 0.25
@@ -99,8 +92,7 @@ def free_space(walls: np.ndarray, width: float, height: float) -> tuple[np.ndarr
 
 def procedural_scenario(seed: int, agents: int = 20, kind: str = "any") -> Scenario:
     """A random world of `kind` (one of KINDS, or "any": KINDS[seed % 4]) with `agents` pedestrians."""
-    if isinstance(agents, bool) or not isinstance(agents, (int, np.integer)) or agents < 0:
-        raise ScenarioError(f"agents must be a non-negative integer, got {agents!r}")
+    check_agents(agents)
     if kind == "any":
         kind = KINDS[int(seed) % len(KINDS)]
     if kind not in _BUILDERS:
@@ -116,18 +108,8 @@ def procedural_scenario(seed: int, agents: int = 20, kind: str = "any") -> Scena
         raise ScenarioError(f"procedural {kind} world (seed {seed}) has no free space")
     start, goal = _start_goal(cells, rng)
     waypoints, clusters = _crowd(cells, agents, rng)
-    scenario = Scenario(
-        name=f"procedural_{kind}_{seed}",
-        walls=walls,
-        waypoints=waypoints,
-        queues={},
-        agents=clusters,
-        start=None,
-        goal=None,
-        bounds=compute_bounds(walls, []),
-        source=f"procedural(seed={seed}, kind={kind!r})",
-    )
-    return finish_scenario(scenario, start=start, goal=goal)
+    return built_scenario(f"procedural_{kind}_{seed}", walls, waypoints, clusters,
+                          f"procedural(seed={seed}, kind={kind!r})", start=start, goal=goal)
 
 
 def _start_goal(cells: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
