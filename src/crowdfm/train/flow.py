@@ -33,6 +33,7 @@ from crowdfm.models.checkpoint import check_config, load_training_state, save_mo
 from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss
 from crowdfm.models.inputs import INPUT_KEYS, inputs_from_dict
 from crowdfm.train.optim import OptimizerConfig, make_optimizer
+from crowdfm.train.plots import plot_flow_history
 
 
 @dataclass
@@ -236,7 +237,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         })
         save_model(exported(), out)
         atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))
-        plot_history(history, out / "loss.png")
+        plot_flow_history(history, out / "loss.png")
 
     bar = tqdm(total=config.steps, initial=step, disable=not config.progress, desc="train-flow", dynamic_ncols=True)
     while step < config.steps:
@@ -279,28 +280,3 @@ def validation_loss(model: FlowModel, val_set: Dataset, config: TrainFlowConfig)
         total += float(cfm_loss(model, batch, noise, config.coupling)) * len(idx)
     model.train(was_training)
     return total / n
-
-
-def plot_history(history: dict, path: Path) -> None:
-    """Training loss (raw and smoothed) and validation loss against step, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    train = np.asarray(history["train"])
-    steps = np.arange(1, len(train) + 1)
-    ax.plot(steps, train, color="tab:blue", alpha=0.25, lw=0.8)
-    window = max(1, len(train) // 50)
-    if len(train) >= window:
-        smooth = np.convolve(train, np.ones(window) / window, mode="valid")
-        ax.plot(steps[window - 1:], smooth, color="tab:blue", label="train")
-    if history["val"]:
-        val = np.asarray(history["val"])
-        ax.plot(val[:, 0], val[:, 1], "o-", color="tab:orange", label="val")
-    ax.set(xlabel="step", ylabel="CFM loss", yscale="log", title="flow training")
-    ax.legend()
-    fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
-    plt.close(fig)

@@ -43,6 +43,7 @@ from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.selection import choosable
 from crowdfm.train.candidates import CandidateConfig, CandidateSet, cost_and_free, load_candidates, load_flow
 from crowdfm.train.optim import OptimizerConfig, make_optimizer
+from crowdfm.train.plots import plot_scorer_history
 from crowdfm.trajectory import DEFAULT_BASIS
 
 
@@ -209,7 +210,7 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
             })
             save_scorer(scorer, out, meta)
             atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))
-            plot_history(history, out / "curves.png")
+            plot_scorer_history(history, out / "curves.png")
 
         bar = tqdm(total=config.steps, initial=step, disable=not progress, desc="train-scorer", dynamic_ncols=True)
         while step < config.steps:
@@ -238,36 +239,6 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
         if state is not None and state["step"] >= config.steps:
             save_scorer(scorer, out, meta)  # a finished run: make sure the export is there
     return TrainScorerResult(scorer.eval(), history, out)
-
-
-def plot_history(history: dict, path: Path) -> None:
-    """Loss (train smoothed, val), validation accuracy and validation HLP (with the best-of-K floor), as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    train = np.asarray(history["train"])
-    steps = np.arange(1, len(train) + 1)
-    window = max(1, len(train) // 50)
-    axes[0].plot(steps, train, color="tab:blue", alpha=0.25, lw=0.8)
-    axes[0].plot(steps[window - 1:], np.convolve(train, np.ones(window) / window, mode="valid"), color="tab:blue", label="train")
-    val = history["val"]
-    if val:
-        at = [v["step"] for v in val]
-        axes[0].plot(at, [v["loss"] for v in val], "o-", color="tab:orange", label="val")
-        axes[1].plot(at, [v["accuracy"] for v in val], "o-", color="tab:orange")
-        axes[2].plot(at, [v["hlp"] for v in val], "o-", color="tab:orange", label="scorer's top choice")
-        axes[2].plot(at, [v["best_of_k"] for v in val], "--", color="black", label="best of K (floor)")
-        axes[2].legend()
-    axes[0].set(xlabel="step", ylabel="loss", title="scorer loss")
-    axes[0].legend()
-    axes[1].set(xlabel="step", ylabel="accuracy", title="val: top logit = closest candidate")
-    axes[2].set(xlabel="step", ylabel="HLP (m)", title="val: human-likeness")
-    fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, dpi=100, format="png"))
-    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------------------------- entry point
