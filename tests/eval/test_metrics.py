@@ -10,7 +10,7 @@ from scipy.stats import binomtest
 
 from crowdfm.errors import CrowdFMError, DataError
 from crowdfm.eval import metrics
-from crowdfm.eval.stats import mean_or_none, wilson_interval
+from crowdfm.eval.stats import mcnemar_exact, mean_or_none, median_or_none, paired_mcnemar, wilson_interval
 from crowdfm.eval.trace import Trace
 
 DT = 0.025
@@ -103,9 +103,11 @@ def test_plan_ms_median_and_episode_metrics_keys():
     trace = make_trace(np.zeros((9, 2)), **kw)
     assert metrics.plan_ms_median(trace) == 3.0
     assert metrics.plan_ms_median(make_trace(np.zeros((9, 2)))) is None
+    assert metrics.plan_ms_p99(trace) == pytest.approx(3.0 + 0.98 * 2.0)  # linear between 3 and 5 at 99 %
+    assert metrics.plan_ms_p99(make_trace(np.zeros((9, 2)))) is None
     assert list(metrics.episode_metrics(trace)) == [
         "outcome", "time", "path_length", "mean_speed", "min_ped_distance", "personal_space_violation",
-        "stalled_time", "jerk", "spl", "plan_ms_median"]
+        "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact"]
 
 
 @settings(max_examples=40, deadline=None)
@@ -138,6 +140,113 @@ def test_metrics_match_plain_loops(seed, n_peds):
     assert metrics.jerk(trace) == pytest.approx(sum(jerks) / len(jerks))
 
 
+# --- collisions by cause ---------------------------------------------------------------------------
+def _line(start, velocity, n):
+    """(n, 2) positions from `start` at constant `velocity`, DT apart."""
+    return np.asarray(start, float) + np.arange(n)[:, None] * DT * np.asarray(velocity, float)
+
+
+def _contact_frame(robot_xy, ped_xy):
+    return int(np.argmax(np.linalg.norm(robot_xy - ped_xy, axis=1) < 0.5))
+
+
+def test_contact_pedestrian_walking_into_a_standing_robot():
+    n = 100
+    robot, ped = np.zeros((n, 2)), _line([2.0, 0.1], [-1.0, 0.0], n)  # 1 m/s at the robot, slightly off-axis
+    c = metrics.contact(make_trace(robot, ped[:, None], outcome="collision_pedestrian"))
+    assert c["kind"] == "pedestrian" and c["pedestrian"] == 0 and c["standing_robot"] is True
+    assert c["time"] == pytest.approx(_contact_frame(robot, ped) * DT) and c["distance"] < 0.5
+    assert c["robot_speed"] == 0.0 and c["ped_speed"] == pytest.approx(1.0)
+    assert c["robot_share"] == 0.0 and c["ped_share"] == 1.0
+    u = ped[_contact_frame(robot, ped)] / np.linalg.norm(ped[_contact_frame(robot, ped)])
+    assert c["closing_speed"] == pytest.approx(u[0] * 1.0)  # the part of 1 m/s along the line of centres
+
+
+def test_contact_robot_driving_into_a_standing_pedestrian():
+    n = 200
+    robot, ped = _line([0.0, 0.0], [0.8, 0.0], n), np.tile([3.0, 0.0], (n, 1))
+    c = metrics.contact(make_trace(robot, ped[:, None], outcome="collision_pedestrian"))
+    assert c["kind"] == "pedestrian" and c["standing_robot"] is False
+    assert c["robot_speed"] == pytest.approx(0.8) and c["ped_speed"] == 0.0
+    assert (c["robot_share"], c["ped_share"]) == (1.0, 0.0)
+    assert c["closing_speed"] == pytest.approx(0.8) and c["robot_approach"] == pytest.approx(0.8)
+
+
+def test_contact_both_moving_and_a_robot_backing_away():
+    n = 100
+    robot, ped = _line([0.0, 0.0], [0.5, 0.0], n), _line([3.0, 0.0], [-1.5, 0.0], n)
+    c = metrics.contact(make_trace(robot, ped[:, None], outcome="collision_pedestrian"))
+    assert c["closing_speed"] == pytest.approx(2.0)
+    assert (c["robot_share"], c["ped_share"]) == (pytest.approx(0.25), pytest.approx(0.75))
+    assert c["standing_robot"] is False
+    # the robot backs away at 0.2 m/s, the pedestrian comes at 1 m/s: all of the approach is the pedestrian's
+    robot, ped = _line([0.0, 0.0], [-0.2, 0.0], n), _line([2.0, 0.0], [-1.0, 0.0], n)
+    c = metrics.contact(make_trace(robot, ped[:, None], outcome="collision_pedestrian"))
+    assert c["robot_approach"] == pytest.approx(-0.2) and c["closing_speed"] == pytest.approx(0.8)
+    assert (c["robot_share"], c["ped_share"]) == (0.0, 1.0) and c["standing_robot"] is False
+    # a pedestrian crossing sideways in front of the robot adds nothing to the closing speed
+    robot, ped = _line([0.0, 0.0], [1.0, 0.0], n), _line([1.0, -1.0], [0.0, 1.0], n)
+    c = metrics.contact(make_trace(robot, ped[:, None], outcome="collision_pedestrian"))
+    k = _contact_frame(robot, ped)
+    u = (ped[k] - robot[k]) / np.linalg.norm(ped[k] - robot[k])
+    assert c["robot_approach"] == pytest.approx(u[0]) and c["ped_approach"] == pytest.approx(-u[1])
+
+
+def test_contact_velocities_use_the_window_before_contact():
+    """A robot at 1 m/s that stops dead 0.075 s before it is hit: over the last 0.1 s it moved 0.025 m
+    (0.25 m/s, not standing); over the last 0.05 s it did not move (standing)."""
+    n = 100
+    ped = _line([2.0, 0.0], [-1.0, 0.0], n)
+    k = _contact_frame(np.zeros((n, 2)), ped)
+    robot = np.zeros((n, 2))
+    robot[: k - 2, 0] = -np.arange(k - 2)[::-1] * DT  # 1 m/s, at x = 0 from frame k - 3 on
+    trace = make_trace(robot, ped[:, None], outcome="collision_pedestrian")
+    assert metrics.contact(trace)["robot_speed"] == pytest.approx(0.25)
+    assert metrics.contact(trace)["standing_robot"] is False
+    assert metrics.contact(trace, window=0.05)["standing_robot"] is True
+
+
+def test_contact_with_a_wall_and_none_without_contact():
+    n = 100
+    robot = _line([0.0, 0.0], [1.0, 0.0], n)
+    trace = make_trace(robot, outcome="collision_wall")
+    trace.walls = np.array([[2.0, -1.0, 2.0, 1.0], [0.0, 5.0, 1.0, 5.0]])
+    c = metrics.contact(trace)
+    assert c["kind"] == "wall" and c["wall"] == 0 and c["distance"] < 0.3
+    assert c["time"] == pytest.approx(int(np.argmax(2.0 - robot[:, 0] < 0.3)) * DT)
+    assert c["robot_speed"] == pytest.approx(1.0) and c["robot_share"] == 1.0 and c["standing_robot"] is False
+    assert c["ped_speed"] is None and c["ped_share"] is None and c["ped_approach"] is None
+    assert c["closing_speed"] == pytest.approx(1.0)
+    assert metrics.contact(make_trace(np.zeros((10, 2)), outcome="timeout")) is None
+    # contact at frame 0 (the reset state) does not count, as in the outcome rules
+    assert metrics.contact(make_trace(np.zeros((10, 2)), np.full((10, 1, 2), 5.0))) is None
+    still = np.zeros((10, 1, 2))
+    still[:] = [0.3, 0.0]
+    assert metrics.contact(make_trace(np.zeros((10, 2)), still))["time"] == pytest.approx(DT)
+
+
+def test_pedestrian_contact_wins_over_a_wall_in_the_same_frame():
+    robot = np.zeros((5, 2))
+    robot[4] = [1.85, 0.0]  # one frame inside both: 0.15 m from the wall, 0.35 m from the pedestrian
+    trace = make_trace(robot, np.tile([2.2, 0.0], (5, 1, 1)), outcome="collision_pedestrian")
+    trace.walls = np.array([[2.0, -1.0, 2.0, 1.0]])
+    assert metrics.contact(trace)["kind"] == "pedestrian"
+
+
+def test_collision_causes_sum_the_contacts():
+    def row(kind, speed, share, standing):
+        return {"outcome": f"collision_{kind}", "contact": {
+            "kind": kind, "robot_speed": speed, "robot_share": share, "ped_share": None if kind == "wall" else
+            (None if share is None else 1 - share), "standing_robot": standing}}
+
+    rows = [row("pedestrian", 0.0, 0.0, True), row("pedestrian", 0.6, 0.8, False), row("pedestrian", 0.3, 0.5, False),
+            row("wall", 0.5, 1.0, False), {"outcome": "success", "contact": None}, {"outcome": "timeout"}]
+    assert metrics.collision_causes(rows) == {
+        "pedestrian": 3, "wall": 1, "standing_robot": 1, "ped_dominated": 1, "robot_dominated": 1,
+        "robot_speed_median": 0.3, "robot_share_mean": pytest.approx(1.3 / 3)}
+    assert metrics.collision_causes([])["robot_speed_median"] is None
+
+
 # --- summary and statistics --------------------------------------------------------------------------
 def _episode(outcome, length, time):
     return {"outcome": outcome, "path_length": length, "time": time, "mean_speed": length / time}
@@ -151,6 +260,8 @@ def test_summary_rates_and_success_only_means():
     assert (s["success_rate"], s["collision_rate"], s["timeout_rate"]) == (0.4, 0.4, 0.2)
     assert s["path_length"] == 12.0 and s["time"] == 24.0 and s["mean_speed"] == 0.5
     assert s["success_ci95"] == list(wilson_interval(2, 5))
+    assert list(s) == ["episodes", "success_rate", "success_ci95", "collision_rate", "timeout_rate", "path_length",
+                       "time", "mean_speed", "collisions"]
     none = metrics.summarize([_episode("timeout", 1.0, 150.0)])
     assert none["path_length"] is None and none["time"] is None and none["success_rate"] == 0.0
     empty = metrics.summarize([])
@@ -177,3 +288,31 @@ def test_wilson_known_value_and_bad_input():
     with pytest.raises(CrowdFMError, match="trials"):
         wilson_interval(0, -1)
     assert mean_or_none([None, 1.0, 3.0]) == 2.0 and mean_or_none([None]) is None
+
+
+def test_mcnemar_exact_on_hand_computed_tables():
+    # b = 12, c = 0: 2 * C(12, 0) / 2^12
+    assert mcnemar_exact(12, 0) == 2 / 4096 == mcnemar_exact(0, 12)
+    # b = 9, c = 7: 2 * (1 + 16 + 120 + 560 + 1820 + 4368 + 8008 + 11440) / 2^16 = 2 * 26333 / 65536
+    assert mcnemar_exact(9, 7) == pytest.approx(52666 / 65536, abs=1e-15)
+    # b = 7, c = 11: 2 * (1 + 18 + 153 + 816 + 3060 + 8568 + 18564 + 31824) / 2^18
+    assert mcnemar_exact(7, 11) == pytest.approx(126008 / 262144, abs=1e-15)
+    assert mcnemar_exact(2, 1) == 1.0 and mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(5, 5) == 1.0
+    assert mcnemar_exact(1, 0) == 1.0 and mcnemar_exact(5, 0) == 2 / 32
+    for bad in (-1, 1.5, True):
+        with pytest.raises(CrowdFMError, match="only_a"):
+            mcnemar_exact(bad, 1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(b=st.integers(0, 300), c=st.integers(0, 300))
+def test_mcnemar_matches_scipy_binomtest(b, c):
+    expected = 1.0 if b + c == 0 else binomtest(b, b + c, 0.5).pvalue
+    assert mcnemar_exact(b, c) == pytest.approx(expected, rel=1e-9, abs=1e-300)
+
+
+def test_paired_mcnemar_pairs_by_seed():
+    a = {1000: True, 1001: True, 1002: False, 1003: True, 1004: True}
+    b = {1000: True, 1001: False, 1002: True, 1003: False, 1005: False}  # 1004 and 1005 unpaired
+    assert paired_mcnemar(a, b) == {"pairs": 4, "only_a": 2, "only_b": 1, "p": 1.0}
+    assert median_or_none([3.0, None, 1.0, 2.0, 10.0]) == 2.5 and median_or_none([]) is None

@@ -10,13 +10,20 @@ from __future__ import annotations
 import numpy as np
 
 from crowdfm.errors import DataError
-from crowdfm.eval.stats import mean_or_none, wilson_interval
-from crowdfm.eval.trace import OUTCOMES, Trace, ped_distances
+from crowdfm.eval.stats import mean_or_none, median_or_none, wilson_interval
+from crowdfm.eval.trace import OUTCOMES, Trace, ped_distances, segment_distances
 
 PERSONAL_SPACE = 0.45
 """m of free space between robot and human below which personal space counts as violated (Hall's intimate zone)"""
 STALL_SPEED = 0.05
 """m/s below which the robot counts as stalled"""
+STANDING_SPEED = 0.1
+"""m/s: a pedestrian contact with the robot slower than this is "pedestrian into a standing robot" """
+CONTACT_WINDOW = 0.1
+"""s: velocities at contact are the displacements over this last stretch before the contact frame (one control
+step of four substeps), so that one substep's integration jitter does not decide the cause"""
+DOMINANT_SHARE = 0.7
+"""a party whose share of the closing speed is at least this "dominates" the contact (collision summaries)"""
 
 
 def _steps(trace: Trace) -> tuple[np.ndarray, np.ndarray]:
@@ -98,6 +105,79 @@ def plan_ms_median(trace: Trace) -> float | None:
     return float(np.median(trace.plan_ms)) if len(trace.plan_ms) else None
 
 
+def plan_ms_p99(trace: Trace) -> float | None:
+    """99th percentile (linear interpolation) of the plan() wall times, ms; None without planning cycles."""
+    return float(np.percentile(trace.plan_ms, 99)) if len(trace.plan_ms) else None
+
+
+def _velocity(xy: np.ndarray, t: np.ndarray, frame: int, window: float) -> np.ndarray:
+    """(2,) mean velocity over the last `window` seconds before `frame` (fewer frames near the start)."""
+    first = int(np.searchsorted(t, t[frame] - window - 1e-9))
+    first = min(first, frame - 1)
+    return (xy[frame] - xy[first]) / (t[frame] - t[first])
+
+
+def contact(trace: Trace, window: float = CONTACT_WINDOW) -> dict | None:
+    """The first contact of the episode and its cause, from the trace alone; None when nothing was touched.
+
+    Contact is the first frame after frame 0 at which the collision rules of `crowdfm.eval.trace` hold (a valid
+    pedestrian centre closer than ped_collision_distance: "pedestrian", checked first; a wall closer than
+    robot_radius: "wall"). With u the unit vector from the robot to what it touched at that frame and v_r, v_p
+    the robot's and the pedestrian's mean velocities over the last `window` seconds before it:
+
+    - robot_speed |v_r|; ped_speed |v_p| (pedestrian contacts);
+    - the approach of each party, robot_approach = v_r . u and ped_approach = -v_p . u (m/s, positive when it
+      moves towards the other), and closing_speed = their sum (the rate at which the centre distance shrinks);
+    - robot_share, ped_share: each party's positive approach over the sum of the positive approaches (they sum
+      to 1; a party moving away has share 0); None when neither approaches. A wall does not move: robot_share is
+      1 whenever the robot approaches it;
+    - standing_robot: robot_speed < STANDING_SPEED (for a pedestrian contact, "pedestrian into a standing
+      robot").
+
+    The episode's outcome is not consulted: success and the outcome rules stay as they are, and a trace whose
+    outcome is a collision has exactly this contact at its last frame.
+    """
+    pos = trace.robot[:, :2]  # (T, 2)
+    d_ped = ped_distances(trace)  # (T, P)
+    hit_ped = np.min(d_ped, axis=1, initial=np.inf) < trace.ped_collision_distance
+    d_wall = segment_distances(pos, trace.walls) if len(trace.walls) else np.full((len(pos), 0), np.inf)
+    hit_wall = np.min(d_wall, axis=1, initial=np.inf) < trace.robot_radius
+    events = np.flatnonzero((hit_ped | hit_wall)[1:]) + 1
+    if len(events) == 0:
+        return None
+    c = int(events[0])
+    v_r = _velocity(pos, trace.t, c, window)
+    out: dict = {"kind": "pedestrian" if hit_ped[c] else "wall", "time": float(trace.t[c])}
+    if hit_ped[c]:
+        p = int(np.argmin(d_ped[c]))
+        rel = trace.peds[c, p] - pos[c]
+        v_p = _velocity(trace.peds[:, p], trace.t, c, window)
+        out.update(pedestrian=p, distance=float(d_ped[c, p]))
+    else:
+        w = int(np.argmin(d_wall[c]))
+        x1, y1, x2, y2 = trace.walls[w]
+        ab = np.array([x2 - x1, y2 - y1])
+        s = float(np.clip(np.dot(pos[c] - [x1, y1], ab) / max(np.dot(ab, ab), 1e-12), 0.0, 1.0))
+        rel = np.array([x1, y1]) + s * ab - pos[c]  # robot centre -> nearest wall point
+        v_p = np.zeros(2)
+        out.update(wall=w, distance=float(d_wall[c, w]))
+    norm = float(np.linalg.norm(rel))
+    u = rel / norm if norm > 0 else np.zeros(2)
+    robot_approach, ped_approach = float(v_r @ u), float(-(v_p @ u))
+    positive = max(robot_approach, 0.0) + max(ped_approach, 0.0)
+    out.update(
+        robot_speed=float(np.linalg.norm(v_r)),
+        ped_speed=float(np.linalg.norm(v_p)) if hit_ped[c] else None,
+        robot_approach=robot_approach,
+        ped_approach=ped_approach if hit_ped[c] else None,
+        closing_speed=robot_approach + ped_approach,
+        robot_share=max(robot_approach, 0.0) / positive if positive > 0 else None,
+        ped_share=(max(ped_approach, 0.0) / positive if positive > 0 else None) if hit_ped[c] else None,
+        standing_robot=bool(np.linalg.norm(v_r) < STANDING_SPEED),
+    )
+    return out
+
+
 def episode_metrics(trace: Trace) -> dict:
     """The per-episode entries of results.json (all but "episode" and "seed")."""
     return {
@@ -111,12 +191,33 @@ def episode_metrics(trace: Trace) -> dict:
         "jerk": jerk(trace),
         "spl": spl(trace),
         "plan_ms_median": plan_ms_median(trace),
+        "plan_ms_p99": plan_ms_p99(trace),
+        "contact": contact(trace),
+    }
+
+
+def collision_causes(episodes: list[dict]) -> dict:
+    """Collisions by cause over a run's episode rows (their "contact" entries, `contact`): counts of pedestrian
+    and wall contacts; among pedestrian contacts, those into a standing robot, those the pedestrian dominates
+    (ped_share >= DOMINANT_SHARE) and those the robot dominates; the median robot speed at contact and the mean
+    robot share (None without pedestrian contacts). Rows without a "contact" entry (older runs) are not counted."""
+    contacts = [e["contact"] for e in episodes if e.get("contact")]
+    ped = [c for c in contacts if c["kind"] == "pedestrian"]
+    return {
+        "pedestrian": len(ped),
+        "wall": sum(c["kind"] == "wall" for c in contacts),
+        "standing_robot": sum(bool(c["standing_robot"]) for c in ped),
+        "ped_dominated": sum(c["ped_share"] is not None and c["ped_share"] >= DOMINANT_SHARE for c in ped),
+        "robot_dominated": sum(c["robot_share"] is not None and c["robot_share"] >= DOMINANT_SHARE for c in ped),
+        "robot_speed_median": median_or_none(c["robot_speed"] for c in ped),
+        "robot_share_mean": mean_or_none(c["robot_share"] for c in ped),
     }
 
 
 def summarize(episodes: list[dict]) -> dict:
     """The "summary" of results.json. Rates over all episodes; path_length, time and mean_speed averaged over
-    the successful ones (the paper's convention; None when there are none); Wilson 95 % interval on success."""
+    the successful ones (the paper's convention; None when there are none); Wilson 95 % interval on success;
+    collisions by cause (`collision_causes`)."""
     n = len(episodes)
     counts = {name: sum(e["outcome"] == name for e in episodes) for name in OUTCOMES}
     wins = [e for e in episodes if e["outcome"] == "success"]
@@ -133,4 +234,5 @@ def summarize(episodes: list[dict]) -> dict:
         "path_length": mean_or_none(e["path_length"] for e in wins),
         "time": mean_or_none(e["time"] for e in wins),
         "mean_speed": mean_or_none(e["mean_speed"] for e in wins),
+        "collisions": collision_causes(episodes),
     }
