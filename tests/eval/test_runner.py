@@ -14,10 +14,10 @@ from crowdfm.eval.trace import Trace, outcome_from_trace
 from crowdfm.planning.base import Plan
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
-# seeds 3 and 4 of dwa in the corridor: a collision and a success
+# seeds 3 and 4 of dwa in the corridor (at least one collision)
 SMALL = dict(planner="dwa", scenario="corridor", episodes=2, seed=3, agents=4, time_limit=20.0)
 EPISODE_KEYS = ["episode", "seed", "outcome", "time", "path_length", "mean_speed", "min_ped_distance",
-                "personal_space_violation", "stalled_time", "jerk", "spl", "plan_ms_median"]
+                "personal_space_violation", "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact"]
 
 
 def test_parse_overrides():
@@ -68,8 +68,8 @@ def small_run(tmp_path_factory):
 
 def test_small_run_writes_results_and_traces(small_run, capsys):
     results = json.loads((small_run / "results.json").read_text())
-    assert {k: results[k] for k in ("planner", "scenario", "agents", "seed")} == {
-        "planner": "dwa", "scenario": "corridor", "agents": 4, "seed": 3}
+    assert {k: results[k] for k in ("planner", "scenario", "agents", "seed", "crowd")} == {
+        "planner": "dwa", "scenario": "corridor", "agents": 4, "seed": 3, "crowd": "pedsim"}
     assert [e["seed"] for e in results["episodes"]] == [3, 4]
     for e in results["episodes"]:
         assert list(e) == EPISODE_KEYS
@@ -79,7 +79,15 @@ def test_small_run_writes_results_and_traces(small_run, capsys):
         assert trace.t[-1] <= 20.0 + 1e-9 and len(trace.plan_t) == int(np.ceil(trace.t[-1] / 0.1 - 1e-9))
     s = results["summary"]
     assert list(s) == ["episodes", "success_rate", "success_ci95", "collision_rate", "timeout_rate", "path_length",
-                       "time", "mean_speed"]
+                       "time", "mean_speed", "collisions"]
+    for e in results["episodes"]:  # the contact found in the trace is the one that ended the episode
+        if e["outcome"].startswith("collision_"):
+            assert e["contact"]["kind"] == e["outcome"].removeprefix("collision_")
+            assert e["contact"]["time"] == pytest.approx(e["time"])
+        else:
+            assert e["contact"] is None
+    assert s["collisions"]["pedestrian"] == sum(e["outcome"] == "collision_pedestrian" for e in results["episodes"])
+    assert s["collisions"]["pedestrian"] >= 1  # SMALL's seeds collide
     assert s["episodes"] == 2 and s["success_ci95"][0] <= s["success_rate"] <= s["success_ci95"][1]
 
 
@@ -99,7 +107,7 @@ def test_resume_skips_finished_episodes_and_refuses_another_config(small_run, tm
     before = json.loads((small_run / "results.json").read_text())
     after = json.loads((out / "results.json").read_text())
     for e in before["episodes"] + after["episodes"]:
-        e.pop("plan_ms_median")  # wall time, not simulation
+        e.pop("plan_ms_median"), e.pop("plan_ms_p99")  # wall time, not simulation
     assert after == before
     with pytest.raises(ConfigError, match="seed"):
         run(out=str(out), **{**SMALL, "seed": 4})
@@ -173,7 +181,7 @@ def test_resume_runs_a_damaged_episode_again_with_one_warning(small_run, tmp_pat
     before = json.loads((small_run / "results.json").read_text())
     after = json.loads((out / "results.json").read_text())
     for e in before["episodes"] + after["episodes"]:
-        e.pop("plan_ms_median")
+        e.pop("plan_ms_median"), e.pop("plan_ms_p99")
     assert after == before
 
 
@@ -268,3 +276,36 @@ def test_results_record_how_many_pedestrians_were_placed(tmp_path):
     results = json.loads((tmp_path / "r" / "results.json").read_text())
     assert results["agents_requested"] == 60 and results["agents"] < 60
     assert len(results["spawn_warnings"]) >= 1 and "placed" in results["spawn_warnings"][0]
+
+
+def test_crowd_model_is_checked_recorded_and_passed_to_the_world(tmp_path):
+    import dataclasses
+
+    from crowdfm.eval.runner import RunSpec
+    from crowdfm.sim.crowd import CrowdConfig
+
+    spec = dict(planner="goal", planner_config={}, scenario="corridor", scenario_dir=None, agents=2, start=None,
+                goal=None, time_limit=1.0, seed=0)
+    assert RunSpec(**spec).crowd == "pedsim"
+    assert RunSpec(**spec).world_config().crowd == CrowdConfig()
+    with pytest.raises(ConfigError, match="crowd must be one of pedsim, body, got 'rvo'"):
+        RunSpec(**spec, crowd="rvo")
+    if "robot_interaction" in {f.name for f in dataclasses.fields(CrowdConfig)}:
+        assert RunSpec(**spec, crowd="body").world_config().crowd.robot_interaction == "body"
+        assert RunSpec(**spec).world_config().crowd.robot_interaction == "pedsim"
+    else:  # the body crowd has not landed in this simulator: a clear error, before anything runs
+        with pytest.raises(ConfigError, match="crowd 'body' needs CrowdConfig.robot_interaction"):
+            run(planner="goal", scenario="corridor", out=str(tmp_path / "b"), episodes=1, agents=2, time_limit=1.0,
+                crowd="body")
+        assert not (tmp_path / "b").exists()
+
+
+def test_a_run_json_from_before_the_crowd_option_resumes(small_run, tmp_path):
+    out = tmp_path / "old"
+    shutil.copytree(small_run, out)
+    config = json.loads((out / "run.json").read_text())
+    del config["crowd"]
+    (out / "run.json").write_text(json.dumps(config))
+    assert run(out=str(out), **SMALL) == 0  # nothing to run: both episodes are there
+    with pytest.raises(ConfigError, match="crowd"):
+        run(out=str(out), crowd="body", **SMALL)

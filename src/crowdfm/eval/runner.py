@@ -13,6 +13,11 @@ An episode whose results file parses and whose trace loads is not run again, so 
 episodes in progress; a damaged one is run again after a one-line warning, and temporary files of killed
 writers are deleted when the run resumes. Each planning process runs torch at `torch_threads` threads
 (crowdfm.threads).
+
+The loop is `prepare_run` (check, create or resume a folder, list its episodes to do) and `execute` (run the
+episodes of one or more folders on a `crowdfm.parallel.Executor`: this process, a process pool or Ray); the
+episode job itself (`run_episode`) writes the files, so every executor leaves the same files. `crowdfm bench`
+(crowdfm.eval.bench) runs many folders through one `execute`.
 """
 
 from __future__ import annotations
@@ -21,15 +26,13 @@ import ast
 import dataclasses
 import inspect
 import json
-import multiprocessing
 import sys
 import time
 import types
 import typing
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -38,14 +41,19 @@ from crowdfm.errors import ConfigError, DataError
 from crowdfm.eval.metrics import episode_metrics, summarize
 from crowdfm.eval.trace import Trace
 from crowdfm.io import ensure_output_dir, remove_stale_temporaries, write_json_atomic
+from crowdfm.parallel import Executor, make_executor
 from crowdfm.planning.base import Plan, Planner, make_planner, planner_factory
 from crowdfm.planning.controller import Controller
-from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads, set_torch_threads
-from crowdfm.threads import torch_threads as pinned_threads
+from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 MAX_CANDIDATES = 16
 """candidate trajectories kept per planning cycle in the trace (evenly spaced over the planner's order)"""
+CROWD_MODELS = ("pedsim", "body")
+"""how pedestrians react to the robot (CrowdConfig.robot_interaction): "pedsim", PEDSIM's social-force neighbour
+(the paper's track), or "body", a crowd that sees the robot as a body (a separate benchmark track)"""
+PRELOAD = ("crowdfm.eval.runner", "crowdfm.sim.world")
+"""modules the process pool's forkserver imports once, before it forks the workers"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,15 +78,34 @@ class RunSpec:
     """episode time limit, s (None: WorldConfig's default)"""
     seed: int
     """seed of episode 0; episode i uses seed + i"""
+    crowd: str = "pedsim"
+    """crowd model, one of CROWD_MODELS (CrowdConfig.robot_interaction)"""
+
+    def __post_init__(self):
+        if self.crowd not in CROWD_MODELS:
+            raise ConfigError(f"crowd must be one of {', '.join(CROWD_MODELS)}, got {self.crowd!r}")
+
+    def world_config(self):
+        """The WorldConfig of this run: the time limit and the crowd model (passed to CrowdConfig only when it is
+        not the default "pedsim", so that this works with a simulator that has only the PEDSIM crowd)."""
+        from crowdfm.sim.crowd import CrowdConfig
+        from crowdfm.sim.world import WorldConfig
+
+        kwargs = {} if self.time_limit is None else {"time_limit": self.time_limit}
+        if self.crowd != "pedsim":
+            if "robot_interaction" not in {f.name for f in dataclasses.fields(CrowdConfig)}:
+                raise ConfigError(f"crowd {self.crowd!r} needs CrowdConfig.robot_interaction, which this simulator "
+                                  "does not have yet (only the PEDSIM crowd, --crowd pedsim, is available)")
+            kwargs["crowd"] = CrowdConfig(robot_interaction=self.crowd)
+        return WorldConfig(**kwargs)
 
     def build_world(self):
         from crowdfm.sim.scenario import load_scenario
-        from crowdfm.sim.world import World, WorldConfig
+        from crowdfm.sim.world import World
 
         scenario = load_scenario(self.scenario, scenario_dir=self.scenario_dir, agents=self.agents,
                                  start=self.start, goal=self.goal)
-        config = WorldConfig() if self.time_limit is None else WorldConfig(time_limit=self.time_limit)
-        return World(scenario, config)
+        return World(scenario, self.world_config())
 
     def build_planner(self) -> Planner:
         return build_planner(self.planner, self.planner_config)
@@ -345,19 +372,6 @@ def run_episode(spec: RunSpec, out: str, index: int, render: bool) -> None:
         render_episode(trace, out / "renders" / f"{_name(index)}.gif")
 
 
-def _worker_context():
-    """forkserver where the platform has it (the server imports crowdfm once, workers fork from it), else spawn."""
-    if "forkserver" not in multiprocessing.get_all_start_methods():
-        return multiprocessing.get_context("spawn")
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["crowdfm.eval.runner", "crowdfm.sim.world"])
-    return context
-
-
-def _init_worker(threads: int = DEFAULT_TORCH_THREADS) -> None:
-    set_torch_threads(threads)
-
-
 def write_results(out: Path, header: dict, episodes: int) -> dict:
     """Rebuild DIR/results.json from the finished episodes among 0 .. episodes-1."""
     rows = [json.loads((out / "episodes" / f"{_name(i)}.json").read_text()) for i in range(episodes)
@@ -368,7 +382,10 @@ def write_results(out: Path, header: dict, episodes: int) -> dict:
 
 
 def _check_resume(out: Path, spec: RunSpec) -> None:
+    """Write DIR/run.json for a new run; for an existing one, refuse a different configuration. A field that an
+    older run.json lacks counts as its default (runs made before the field existed resume)."""
     config = json.loads(json.dumps(dataclasses.asdict(spec)))
+    defaults = {f.name: f.default for f in dataclasses.fields(RunSpec) if f.default is not dataclasses.MISSING}
     path = out / "run.json"
     if path.exists():
         try:
@@ -379,7 +396,7 @@ def _check_resume(out: Path, spec: RunSpec) -> None:
         if not isinstance(old, dict):
             raise DataError(f"{path} must hold a JSON object, got {type(old).__name__}; delete it or use another --out")
         for key, value in config.items():
-            if old.get(key) != value:
+            if old.get(key, defaults.get(key)) != value:
                 raise ConfigError(f"{path} was written for {key}={old.get(key)!r}, this run has {key}={value!r}; "
                                   "use another --out to start a new run")
     else:
@@ -402,6 +419,64 @@ def _summary_line(results: dict) -> str:
     return f"{head}\n{row}"
 
 
+# the execution loop ------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class RunFolder:
+    """One run folder ready to execute: its spec, its header (results.json's top entries), the episodes still to
+    do (`todo`) out of `episodes`, and whether to render."""
+
+    spec: RunSpec
+    out: Path
+    header: dict
+    episodes: int
+    todo: list[int]
+    render: bool = False
+
+
+def prepare_run(spec: RunSpec, out: str, episodes: int, render: bool = False) -> RunFolder:
+    """Check the spec in this process (world, start/goal, planner), create or resume the folder (run.json must
+    match), delete temporaries of killed writers and list the episodes to run; nothing is run yet."""
+    if episodes < 1:
+        raise ConfigError(f"episodes must be >= 1, got {episodes}")
+    if spec.seed < 0:
+        raise ConfigError(f"seed must be >= 0, got {spec.seed}")
+    world = spec.build_world()  # fails early, in this process, on an unknown world or a bad start/goal
+    world.reset(spec.seed)
+    spec.build_planner()
+    out_dir = ensure_output_dir(out, "out")
+    _check_resume(out_dir, spec)
+    for folder in (out_dir, out_dir / "traces", out_dir / "episodes", out_dir / "renders"):
+        remove_stale_temporaries(folder)  # left by writers that were killed mid-write
+    spawn = world.crowd.spawn_report  # episode 0's crowd: how many of the requested pedestrians were placed
+    header = {"planner": spec.planner, "scenario": world.scenario.name, "agents": spawn.spawned,
+              "agents_requested": spawn.requested, "spawn_warnings": list(spawn.warnings), "seed": spec.seed,
+              "crowd": spec.crowd}
+    todo = [i for i in range(episodes)
+            if not _check_episode(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
+    return RunFolder(spec, out_dir, header, episodes, todo, render)
+
+
+def execute(folders: list[RunFolder], executor: Executor, bar=None) -> list[dict]:
+    """Run every folder's remaining episodes on `executor` (all folders' episodes in one queue), rebuilding a
+    folder's results.json each time one of its episodes finishes; the final results of each folder."""
+    jobs = {}
+    for folder in folders:
+        for i in folder.todo:
+            jobs[executor.submit(run_episode, folder.spec, str(folder.out), i, folder.render)] = folder
+    for job in executor.as_completed(list(jobs)):
+        job.result()
+        folder = jobs[job]
+        write_results(folder.out, folder.header, folder.episodes)
+        if bar is not None:
+            bar.update()
+    return [write_results(f.out, f.header, f.episodes) for f in folders]
+
+
+def check_ray_option(ray: str | None) -> None:
+    if ray is not None and not ray.strip():
+        raise ConfigError("ray must be 'local' or a Ray cluster address, got ''")
+
+
 # the command -------------------------------------------------------------------------------------------
 def run(
     *,
@@ -416,7 +491,9 @@ def run(
     scenario_dir: str | None = None,
     time_limit: float | None = None,
     planner_config: tuple[str, ...] = (),
+    crowd: Literal["pedsim", "body"] = "pedsim",
     workers: int = 1,
+    ray: str | None = None,
     torch_threads: int = DEFAULT_TORCH_THREADS,
     render: bool = False,
 ) -> int:
@@ -435,7 +512,12 @@ def run(
         time_limit: episode time limit in seconds (default: the world's, 150 s).
         planner_config: planner overrides KEY=VALUE: a constructor keyword (config=fast) or a field of the
             planner's config, dotted for nested ones (steer.turn_time=0.3); values are Python literals or strings.
-        workers: parallel worker processes (each builds its own planner and world).
+        crowd: how pedestrians react to the robot: pedsim (PEDSIM's social force, the paper's track) or body
+            (they see the robot as a body; a separate benchmark track). Recorded in results.json.
+        workers: parallel worker processes (each builds its own planner and world); with --ray local, the CPUs
+            of the local Ray instance (all cores when 1).
+        ray: run the episodes as Ray tasks: "local" (a Ray instance on this machine) or a Ray cluster address
+            (its nodes need crowdfm installed and OUT on a shared filesystem). Needs `pip install 'crowdfm[ray]'`.
         torch_threads: torch threads of each planning process (this one with --workers 1, else each worker).
         render: also write a GIF per episode and a PNG of all the run's paths.
     """
@@ -443,45 +525,19 @@ def run(
         if value < low:
             raise ConfigError(f"{name} must be >= {low}, got {value}")
     check_threads(torch_threads)
+    check_ray_option(ray)
     spec = RunSpec(planner=planner, planner_config=parse_overrides(planner_config), scenario=scenario,
-                   scenario_dir=scenario_dir, agents=agents, start=start, goal=goal, time_limit=time_limit, seed=seed)
-    world = spec.build_world()  # fails early, in this process, on an unknown world or a bad start/goal
-    world.reset(seed)
-    spec.build_planner()
-    out_dir = ensure_output_dir(out, "out")
-    _check_resume(out_dir, spec)
-    for folder in (out_dir, out_dir / "traces", out_dir / "episodes", out_dir / "renders"):
-        remove_stale_temporaries(folder)  # left by writers that were killed mid-write
-    spawn = world.crowd.spawn_report  # episode 0's crowd: how many of the requested pedestrians were placed
-    header = {"planner": planner, "scenario": world.scenario.name, "agents": spawn.spawned,
-              "agents_requested": spawn.requested, "spawn_warnings": list(spawn.warnings), "seed": seed}
-
-    todo = [i for i in range(episodes)
-            if not _check_episode(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
-    with tqdm(total=episodes, initial=episodes - len(todo), desc=f"{planner} {header['scenario']}", unit="ep") as bar:
-        if workers == 1 or len(todo) <= 1:
-            with pinned_threads(torch_threads):
-                for i in todo:
-                    run_episode(spec, str(out_dir), i, render)
-                    write_results(out_dir, header, episodes)
-                    bar.update()
-        else:
-            context = _worker_context()
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=context, initializer=_init_worker,
-                                     initargs=(torch_threads,)) as pool:
-                futures = [pool.submit(run_episode, spec, str(out_dir), i, render) for i in todo]
-                try:
-                    for future in as_completed(futures):
-                        future.result()
-                        write_results(out_dir, header, episodes)
-                        bar.update()
-                except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
-    results = write_results(out_dir, header, episodes)
+                   scenario_dir=scenario_dir, agents=agents, start=start, goal=goal, time_limit=time_limit, seed=seed,
+                   crowd=crowd)
+    folder = prepare_run(spec, out, episodes, render)
+    with tqdm(total=episodes, initial=episodes - len(folder.todo), desc=f"{planner} {folder.header['scenario']}",
+              unit="ep") as bar:
+        with make_executor(workers, ray, torch_threads, jobs=len(folder.todo), preload=PRELOAD) as executor:
+            (results,) = execute([folder], executor, bar)
     if render:
         from crowdfm.viz.run_plot import plot_run
 
-        plot_run([Trace.load(out_dir / "traces" / f"{_name(i)}.npz") for i in range(episodes)], out_dir / "paths.png")
+        plot_run([Trace.load(folder.out / "traces" / f"{_name(i)}.npz") for i in range(episodes)],
+                 folder.out / "paths.png")
     print(_summary_line(results))
     return 0
