@@ -134,7 +134,7 @@ class PoolExecutor(Executor):
             yield by_future[future]
 
     def shutdown(self, cancel: bool = False) -> None:
-        self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+        self._pool.shutdown(wait=True, cancel_futures=cancel)  # running jobs finish (a Ctrl-C reaches them too)
 
 
 def import_ray():
@@ -176,6 +176,11 @@ class RayExecutor(Executor):
                 raise ConfigError(f"ray: cannot connect to the Ray cluster at {address!r}: "
                                   f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
         self._task = ray.remote(num_cpus=1)(call_with_threads)
+
+    @property
+    def cpus(self) -> int:
+        """The CPUs of the Ray instance (how many tasks run at once)."""
+        return max(1, int(self._ray.cluster_resources().get("CPU", 1)))
 
     def submit(self, fn, *args) -> Job:
         return _RayJob(self._ray, self._task.remote(self.torch_threads, fn, *args))

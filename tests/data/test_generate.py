@@ -234,3 +234,26 @@ def test_no_labelled_state_in_a_shard_is_an_error(tmp_path, monkeypatch):
     monkeypatch.setattr(gen, "run_episode", lambda config, item: gen.EpisodeResult(item.index, [], 1, "collision_wall", 1))
     with pytest.raises(DataError, match="no labelled state"):
         generate(tmp_path, 5, GenerateConfig(executors=("expert",), episodes_per_shard=2), workers=0, progress=False)
+
+
+@needs_sim
+@pytest.mark.slow
+def test_ray_tasks_give_the_same_samples(tmp_path):
+    """Ray tasks on a local instance (two CPUs) reproduce the in-process samples; skipped without Ray."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'crowdfm[ray]'): the Ray path is untested")
+    cfg = GenerateConfig(**TINY)
+    generate(tmp_path / "a", 3, cfg, workers=0, progress=False)
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        run = generate(tmp_path / "b", 3, cfg, workers=2, progress=False, ray="local")
+    finally:
+        if started:
+            ray.shutdown()
+    assert run["executor"] == "ray"
+    (na, a), (nb, b) = _columns(tmp_path / "a"), _columns(tmp_path / "b")
+    assert na == nb
+    for x, y in zip(a, b):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)

@@ -26,9 +26,7 @@ import itertools
 import math
 import time
 from collections import Counter, deque
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +34,11 @@ import numpy as np
 from crowdfm.data.store import MAX_MODES, ExpertSample, ShardStore, make_schema, stack_samples
 from crowdfm.errors import ConfigError, DataError, ScenarioError
 from crowdfm.io import ensure_output_dir
+from crowdfm.parallel import InProcessExecutor, PoolExecutor, RayExecutor
 from crowdfm.planning.base import Plan, available_planners, make_planner
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
 from crowdfm.planning.controller import Controller
-from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads, set_torch_threads
+from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 EPISODE_SEED_BASE = 10**6
@@ -301,26 +300,6 @@ def run_episode(config: GenerateConfig, item: WorkItem) -> EpisodeResult:
 
 
 # ------------------------------------------------------------------------------------------------ the job
-class _InProcess:
-    """The executor interface, run in this process (workers=0): for tests and debugging."""
-
-    class _Done:
-        def __init__(self, value):
-            self._value = value
-
-        def result(self):
-            return self._value
-
-        def cancel(self):
-            return False
-
-    def submit(self, fn, *args):
-        return self._Done(fn(*args))
-
-    def shutdown(self, cancel_futures: bool = False):
-        pass
-
-
 def _open_store(out: Path, config: GenerateConfig) -> ShardStore:
     """The dataset folder, new or resumed; a resumed one must have been made with the same configuration."""
     store = ShardStore(out, schema=make_schema(max_modes=config.max_modes))
@@ -335,10 +314,15 @@ def _open_store(out: Path, config: GenerateConfig) -> ShardStore:
 
 
 def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int = 2, progress: bool = True,
-             torch_threads: int = DEFAULT_TORCH_THREADS) -> dict:
+             torch_threads: int = DEFAULT_TORCH_THREADS, ray: str | None = None) -> dict:
     """Generate (or resume, or extend) the dataset at `out` until it holds >= `samples` samples. Returns a
     summary of this run (also appended to the manifest's meta["runs"]). Every process that plans (this one with
-    workers=0, else each worker) runs torch at `torch_threads` threads (crowdfm.threads)."""
+    workers=0, else each worker or Ray task) runs torch at `torch_threads` threads (crowdfm.threads).
+
+    The episodes run on a crowdfm.parallel executor: this process (workers=0), a pool of `workers` spawned
+    processes, or Ray tasks when `ray` is given ("local": a Ray instance here with `workers` CPUs, all when
+    workers <= 1; or a cluster address). The episodes return their samples and this process writes the shards,
+    in item order, so every executor gives the same dataset."""
     import torch
     from tqdm import tqdm
 
@@ -352,19 +336,20 @@ def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int
     outcomes: Counter = Counter()
     unlabelled = steps = 0
     threads = torch.get_num_threads()
-    if workers == 0:
-        set_torch_threads(torch_threads)
-        pool = _InProcess()
+    if ray is not None:
+        pool = RayExecutor(ray, torch_threads, num_cpus=workers if workers > 1 else None)
+    elif workers == 0:
+        pool = InProcessExecutor(torch_threads)
     else:
-        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=set_torch_threads,
-                                   initargs=(torch_threads,))
+        pool = PoolExecutor(workers, torch_threads)  # spawned workers
+    ahead = max(1, 2 * (pool.cpus if ray is not None else workers))  # items in flight
     bar = tqdm(total=samples, initial=min(start_samples, samples), unit="sample", disable=not progress)
     pending: deque = deque()
     items = itertools.count(store.meta["next_item"])
     buffer: list[EpisodeResult] = []
     try:
         while store.num_samples < samples:
-            while len(pending) < max(1, 2 * workers):
+            while len(pending) < ahead:
                 i = next(items)
                 pending.append(pool.submit(run_episode, config, work_item(config, i)))
             result = pending.popleft().result()
@@ -383,9 +368,7 @@ def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int
                 steps += sum(r.steps for r in buffer)
                 buffer = []
     finally:
-        for f in pending:
-            f.cancel()
-        pool.shutdown(cancel_futures=True)
+        pool.shutdown(cancel=True)  # the items fetched ahead are not needed
         bar.close()
         torch.set_num_threads(threads)
     seconds = time.perf_counter() - start_time
@@ -395,6 +378,7 @@ def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int
         "seconds": round(seconds, 3),
         "samples_per_second": round(made / seconds, 3) if seconds > 0 else 0.0,
         "workers": workers,
+        "executor": pool.kind,
         "outcomes": dict(outcomes),
         "unlabelled_states": unlabelled,
         "control_steps": steps,
@@ -416,6 +400,7 @@ def generate_data(
     max_steps: int = 300,
     expert_preset: str = "fast",
     torch_threads: int = DEFAULT_TORCH_THREADS,
+    ray: str | None = None,
 ) -> int:
     """Make the expert dataset: closed-loop rollouts labelled by the cem expert, in resumable HDF5 shards.
 
@@ -431,10 +416,12 @@ def generate_data(
         max_steps: control steps per episode at most.
         expert_preset: the cem expert's preset.
         torch_threads: torch threads of each process that plans (this one with --workers 0, else each worker).
+        ray: run the episodes as Ray tasks: "local" (a Ray instance here, --workers CPUs) or a Ray cluster
+            address (its nodes need crowdfm installed); the shards are written here. Needs 'crowdfm[ray]'.
     """
     config = GenerateConfig(seed=seed, worlds=tuple(worlds), episodes_per_shard=episodes_per_shard,
                             label_every=label_every, max_steps=max_steps, expert_preset=expert_preset)
-    run = generate(out, samples, config, workers=workers, torch_threads=torch_threads)
+    run = generate(out, samples, config, workers=workers, torch_threads=torch_threads, ray=ray)
     print(f"{run['samples']} new samples in {run['seconds']:.1f} s: {run['samples_per_second']:.1f} samples/s "
           f"with {workers} workers; {run['total_samples']} in {out}; outcomes {run['outcomes']}")
     return 0
