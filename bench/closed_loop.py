@@ -1,60 +1,43 @@
-"""The paper's closed-loop table: every planner in every world, same seeds, then one summary table.
+"""Deprecated: use `crowdfm bench`. A thin wrapper kept so that old command lines still work:
 
     python bench/closed_loop.py --planners goal dwa sfm orca --worlds cumberland_35 lobby_35 freiburg_35 \
         --episodes 30 --out runs/table [--workers 2]
 
-Each (planner, world) is an ordinary `crowdfm run` into OUT/PLANNER/WORLD (resumable: re-running skips finished
-episodes). Prints a markdown table and writes OUT/table.json.
+is `crowdfm bench --sweep SWEEP --out runs/table --workers 2` with a one-table sweep of those planners and worlds
+(written to OUT/closed_loop_sweep.json), seeds from --seed (1000). The runs go to OUT/cells/PLANNER/WORLD and
+the tables to OUT/tables.md (crowdfm.eval.bench); the paper's suite is `crowdfm bench --suite paper`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import platform
+import sys
 from pathlib import Path
 
-from crowdfm.eval.runner import run
+from crowdfm.eval.bench import PAPER_WORLDS, bench
 
 
-def fmt(x, spec=".2f"):
-    return "-" if x is None else format(x, spec)
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--planners", nargs="+", required=True)
-    ap.add_argument("--worlds", nargs="+", default=["cumberland_35", "lobby_35", "freiburg_35"])
-    ap.add_argument("--episodes", type=int, default=30)
+    ap.add_argument("--worlds", nargs="+", default=PAPER_WORLDS)
+    ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000, help="first episode seed (the benchmark's seeds)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ray", default=None, help="'local' or a Ray cluster address")
     ap.add_argument("--out", default="runs/table")
     args = ap.parse_args()
-    rows = []
-    for world in args.worlds:
-        for planner in args.planners:
-            out = Path(args.out) / planner / world
-            run(planner=planner, scenario=world, out=str(out), episodes=args.episodes, seed=args.seed,
-                workers=args.workers)
-            res = json.loads((out / "results.json").read_text())
-            s = res["summary"]
-            plan_ms = sorted(e["plan_ms_median"] for e in res["episodes"] if e["plan_ms_median"] is not None)
-            rows.append({"world": world, "planner": planner, **s,
-                         "plan_ms_median": plan_ms[len(plan_ms) // 2] if plan_ms else None})
-    lines = ["| world | planner | episodes | success | 95% CI | collision | timeout | length m | time s | speed m/s | plan ms |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lo, hi = r["success_ci95"]
-        lines.append(f"| {r['world']} | {r['planner']} | {r['episodes']} | {fmt(r['success_rate'])} | "
-                     f"[{lo:.2f}, {hi:.2f}] | {fmt(r['collision_rate'])} | {fmt(r['timeout_rate'])} | "
-                     f"{fmt(r['path_length'], '.1f')} | {fmt(r['time'], '.1f')} | {fmt(r['mean_speed'])} | "
-                     f"{fmt(r['plan_ms_median'], '.1f')} |")
-    table = "\n".join(lines)
-    print(table)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "table.json").write_text(json.dumps({"machine": platform.platform(), "rows": rows}, indent=2))
-    (Path(args.out) / "table.md").write_text(table + "\n")
+    print("bench/closed_loop.py is deprecated: use `crowdfm bench` (see crowdfm bench --help)", file=sys.stderr)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sweep = out / "closed_loop_sweep.json"
+    reference = "crowdfm" if "crowdfm" in args.planners else args.planners[0]
+    sweep.write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "tables": [{
+        "name": "closed_loop", "title": "Closed loop", "planners": args.planners, "worlds": args.worlds,
+        "reference": reference}]}, indent=1))
+    return bench(out=str(out), sweep=str(sweep), workers=args.workers, ray=args.ray)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
