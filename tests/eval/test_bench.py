@@ -232,6 +232,8 @@ def test_bench_resumes_losing_only_the_episodes_in_progress(tiny_bench, tmp_path
     before = (copy / "tables" / "tiny.json").stat().st_mtime_ns
     assert B.bench(out=str(copy), tables_only=True) == 0
     assert (copy / "tables" / "tiny.json").stat().st_mtime_ns != before
+    # the tables quote the command that ran the episodes (the resume's), not the --tables-only one
+    assert f"Made by `crowdfm bench --out {copy}` on" in (copy / "tables.md").read_text()
 
 
 def test_bench_errors_are_one_line_and_named(tmp_path):
@@ -303,3 +305,15 @@ def test_ray_gives_identical_episode_files(tiny_bench, tmp_path):
             ray.shutdown()
     _same(_episode_files(out), _episode_files(tmp_path / "ray"))
     assert json.loads((tmp_path / "ray" / "bench.json").read_text())["command"].endswith("--ray local")
+
+
+def test_ray_option_without_ray_installed_is_a_named_error(tmp_path, monkeypatch):
+    import sys
+
+    from crowdfm.parallel import make_executor
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed: `import ray` raises ImportError
+    with pytest.raises(ConfigError, match=r"ray: --ray needs the Ray package.*crowdfm\[ray\]"):
+        make_executor(2, ray="local")
+    with pytest.raises(ConfigError, match="ray must be 'local' or a Ray cluster address"):
+        B.bench(out=str(tmp_path / "r"), suite="smoke-one", ray=" ")

@@ -23,7 +23,8 @@ an ordinary `crowdfm run` folder, so a killed bench loses only the episodes in p
 command again resumes; cells shared by several tables (same planner, settings, world, agents, crowd, seeds) are
 run once. The folder:
 
-    OUT/bench.json                         the sweep as resolved (every cell), and every invocation: command, machine
+    OUT/bench.json                         the sweep as resolved (every cell); the command and machine of the last
+                                           run (the tables quote them) and every invocation
     OUT/cells/LABEL/WORLD[_aN][_CROWD]/    one run folder per cell (run.json, results.json, episodes/, traces/)
     OUT/tables.md                          every table in Markdown, with the command and the machine
     OUT/tables/NAME.md|.tex|.json          each table: Markdown, LaTeX (booktabs) and the numbers
@@ -452,7 +453,7 @@ def latex(numbers: dict, provenance: str) -> str:
         for r in members:
             c = _main_cells(r)
             success = c[3].split(" ")[0]
-            if r.get("success_rate") is not None and r["success_rate"] == best:
+            if r.get("success_rate") is not None and r["success_rate"] == best > 0:
                 success = rf"\textbf{{{success}}}"
             ci = c[3][len(c[3].split(" ")[0]) + 1:]
             p = r["mcnemar_vs_reference"]
@@ -646,7 +647,10 @@ def bench(
             print(f"crowdfm bench: {table.name}: {note}", file=sys.stderr)
     resolved = {"tables": [{"name": t.name, "title": t.title, "reference": t.reference, "notes": t.notes,
                             "cells": [dataclasses.asdict(c) | {"folder": c.folder} for c in t.cells]} for t in tables]}
-    invocation = {"command": command, "argv": sys.argv, "machine": m}
+    invocation = {"command": command, "argv": sys.argv, "machine": m, "tables_only": tables_only}
+    previous = [i for i in record.get("invocations", []) if not i.get("tables_only")]
+    if tables_only and previous:  # the tables say the command that ran the episodes, and where
+        command, m = previous[-1]["command"], previous[-1]["machine"]
     record = {"sweep": definition if "tables" in definition else {"tables": [definition]}, "resolved": resolved,
               "command": command, "machine": m, "invocations": record.get("invocations", []) + [invocation]}
     write_json_atomic(record_path, json.loads(json.dumps(record, default=list)), indent=1)
