@@ -38,9 +38,7 @@ def test_paper_suite_resolves_to_the_paper_tables():
     # the selector table's cells and cfm's are Table I's: run once
     cells = B.unique_cells(list(tables.values()))
     assert len(cells) == len(t1.cells) + len(tables["agents45"].cells) + len(guidance.cells)
-    assert "cells/crowdfm/lobby_35" in cells and "cells/cfm_steps=5_/freiburg_25" not in cells
-    assert "cells/cfm[steps=5]/freiburg_25".replace("[", "_").replace("]", "") in {
-        f.replace("[", "_").replace("]", "") for f in cells}
+    assert {"cells/crowdfm/lobby_35", "cells/goal/freiburg_35_a45", "cells/cfm_steps=5/freiburg_25"} <= set(cells)
 
 
 def test_sweep_axes_cross_and_overrides_apply():
