@@ -41,6 +41,9 @@ class Plan:
     """(v, omega) for planners that choose a velocity directly; the controller then applies it"""
     timings: dict[str, float] = field(default_factory=dict)
     """per-stage wall time in milliseconds, e.g. {"flow": 11.2, "projection": 4.1, "total": 16.0}"""
+    evasive: bool = False
+    """True when the plan is a deliberate evasive choice made because no candidate was collision-free (the planner
+    compared it with stopping): the controller follows it even when `safe` is False"""
     info: dict = field(default_factory=dict)
 
 

@@ -183,6 +183,7 @@ class CEMPlanner:
             coeffs=coeffs[best],
             waypoints=self.basis.positions(coeffs[best]).astype(np.float32),
             safe=safe,
+            evasive=choice.tier == "evade",
             candidates=coeffs,
             costs=costs,
             chosen=best,

@@ -45,7 +45,8 @@ REASONS = {
     "turn": "the pursuit target is behind: turn in place",
     "arrived": "the plan barely moves (target within 5 cm): stop",
     "command": "the plan's own command, clipped to the limits",
-    "unsafe": "the plan is flagged unsafe: brake",
+    "unsafe": "the plan is flagged unsafe (and not evasive): brake",
+    "evade": "the plan is unsafe but a deliberate evasive choice (`Plan.evasive`): pure pursuit of it",
     "bad plan": "not a Plan (no `safe`, `command` or `coeffs`): brake",
     "bad safe": "the plan's `safe` flag is not a bool: brake",
     "bad command": "the plan's command is not two finite real numbers: brake",
@@ -96,7 +97,8 @@ class Controller:
             return "bad plan", 0.0, 0.0
         if not isinstance(plan.safe, (bool, np.bool_)):
             return "bad safe", 0.0, 0.0
-        if not plan.safe:  # an unsafe plan always brakes, whatever command it carries
+        evading = not plan.safe and getattr(plan, "evasive", False) is True  # a deliberate escape: follow it
+        if not plan.safe and not evading:  # an unsafe plan brakes, whatever command it carries
             return "unsafe", 0.0, 0.0
         if plan.command is not None:
             command = _finite_real_array(plan.command, (2,))
@@ -124,4 +126,4 @@ class Controller:
         w = min(max(w, -robot.omega_max), robot.omega_max)
         # slow down for sharp turns so the path is followed rather than cut
         v = min(v, robot.v_max * max(0.2, 1.0 - abs(w) / robot.omega_max * 0.5))
-        return "track", v, w
+        return ("evade" if evading else "track"), v, w

@@ -204,6 +204,7 @@ class CrowdFMPlanner:
             coeffs=coeffs[best],
             waypoints=DEFAULT_BASIS.positions(coeffs[best]).astype(np.float32),
             safe=safe,
+            evasive=choice.tier == "evade",
             candidates=coeffs,
             costs=costs,
             chosen=best,
