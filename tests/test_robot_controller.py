@@ -176,3 +176,21 @@ def test_controller_output_is_always_finite_and_limited(values, command, safe):
     assert 0.0 <= v <= ctl.robot.v_max and abs(w) <= ctl.robot.omega_max
     if not safe or ctl.last_reason.startswith(("bad", "non-finite")):
         assert (v, w) == (0.0, 0.0)
+
+
+def test_an_unsafe_evasive_plan_is_followed_and_an_unsafe_plain_one_brakes():
+    """`Plan.evasive` marks a deliberate escape chosen over stopping: the controller tracks it even though it is
+    not contact-free over the first second; the same plan without the mark brakes."""
+    from crowdfm.planning.base import Plan
+    from crowdfm.planning.controller import Controller
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    coeffs = DEFAULT_BASIS.straight_line((0.0, 0.0), (0.6, 0.3))
+    plan = Plan(coeffs=coeffs, waypoints=DEFAULT_BASIS.positions(coeffs), safe=False)
+    ctl = Controller()
+    assert ctl.command(plan) == (0.0, 0.0) and ctl.last_reason == "unsafe"
+    plan.evasive = True
+    v, w = ctl.command(plan)
+    assert ctl.last_reason == "evade" and v > 0.3 and w > 0  # drives along it, turning left
+    plan.evasive = "yes"  # not a bool: no escape hatch
+    assert ctl.command(plan) == (0.0, 0.0)
