@@ -212,3 +212,25 @@ def test_selector_cost_selects_by_the_cost_function_by_every_route(checkpoint):
         np.testing.assert_allclose(plan.candidates, xi.numpy(), err_msg=route)
         np.testing.assert_allclose(plan.costs, J.numpy(), rtol=1e-6, err_msg=route)
     assert make_planner("crowdfm", checkpoint=checkpoint).config.selector == "scorer"
+
+
+def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
+    """A pedestrian walking straight at the robot and a wall of points beside it block every candidate over the
+    horizon; with safety.evade the choice is the largest evasion score (candidates and the straight stop) and is
+    marked evasive; without it, the best-ranked candidate, not evasive."""
+    from crowdfm.planning.selection import SafetyModel
+
+    obs = Observation.empty(goal=(6.0, 0.0), velocity=(0.8, 0.0))
+    obs.points[:60] = np.stack([np.linspace(0.5, 6.0, 60), np.full(60, 0.7)], axis=1)
+    obs.points[60:100] = np.stack([np.linspace(0.5, 6.0, 40), np.full(40, -0.7)], axis=1)
+    obs.points_mask[:] = True
+    obs.peds[0] = [2.5, 0.0, -1.0, 0.0]
+    obs.peds_mask[0] = True
+    plain = planner("crowdfm-cost", checkpoint).plan(obs)
+    assert plain.info["tier"] == "rank" and not plain.evasive
+    p = planner("crowdfm-cost", checkpoint, safety=SafetyModel(evade=True))
+    plan = p.plan(obs)
+    assert plan.info["tier"] == "evade" and plan.evasive and len(plan.candidates) == K + 1
+    scene = p.cost.scene(obs.sanitized())
+    score = p.cost.evasion(torch.as_tensor(plan.candidates), scene)
+    assert plan.chosen == int(torch.argmax(score))
