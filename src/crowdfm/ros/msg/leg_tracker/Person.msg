@@ -1,0 +1,4 @@
+# Pose of a person
+geometry_msgs/Pose pose
+uint32 id
+

@@ -1,0 +1,5 @@
+# Array of person positions
+std_msgs/Header header
+Person[] people
+
+

@@ -1,0 +1,2 @@
+Header header
+pedsim_msgs/AgentState[] agent_states
