@@ -145,3 +145,34 @@ def test_ros_is_optional():
 
         with pytest.raises(CrowdFMError, match="crowdfm ros-setup"):
             crowdfm.ros.require_rospy()
+
+
+@requires_ros
+def test_ros_does_not_shadow_the_environment():
+    """Debian's dist-packages come after this environment's packages: numpy and torch are the environment's."""
+    import sys
+
+    import numpy
+    import rospy
+    import torch
+
+    debian = "/usr/lib/python3/dist-packages"
+    assert rospy.__file__.startswith(debian) or debian not in sys.path
+    assert not numpy.__file__.startswith(debian) and not torch.__file__.startswith(debian)
+    if debian in sys.path:
+        assert all(sys.path.index(debian) > i for i, p in enumerate(sys.path) if p.endswith("site-packages")
+                   and p != debian and p in sys.path[: sys.path.index(debian)])
+
+
+def test_shipped_launch_and_rviz_files():
+    import xml.etree.ElementTree as ET
+    from importlib import resources
+
+    root = resources.files("crowdfm.ros")
+    launch = ET.fromstring((root / "launch" / "crowdfm_sim.launch").read_text())
+    assert {n.get("type") for n in launch.iter("node")} >= {"ros_sim", "ros_node"}
+    for n in ("ros_sim", "ros_node"):
+        assert (root / "scripts" / n).is_file()
+    assert ET.fromstring((root / "package.xml").read_text()).findtext("name") == "crowdfm_ros"
+    text = (root / "rviz" / "crowdfm.rviz").read_text()
+    assert "/crowdfm_node/trajectory" in text and "/crowdfm_node/candidates" in text
