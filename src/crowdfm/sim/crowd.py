@@ -9,6 +9,8 @@ Per agent i the acceleration is the sum of
 - group forces (gaze, coherence, repulsion; Moussaid et al. 2010 in pedsim_simulator's default, smoothed
   form) among members of a group, groups drawn from each cluster with sizes ~ Poisson(1.1) conditioned on >= 1;
 - a small Gaussian random force;
+- only with `robot_interaction="body"` (not PEDSIM; a separate benchmark track): a body force from the robot's
+  disc, PEDSIM's obstacle force with the robot as the obstacle (see `robot_body_forces`);
 - a body contact force (Helbing, Farkas & Vicsek 2000: contact_weight x overlap, along the centre line)
   between agents closer than two body radii. PEDSIM has none; its bounded social force lets dense crowds
   interpenetrate (centres 0.15 m apart in the paper worlds); set contact_weight=0 for pure PEDSIM.
@@ -49,6 +51,9 @@ from crowdfm.sim.global_path import OccupancyGrid
 from crowdfm.sim.scenario import GRID_RESOLUTION, MAP_MARGIN, Scenario, check_size, nearest_walls
 
 ELDER_TYPE = 3
+ROBOT_INTERACTIONS = ("pedsim", "body")
+"""how pedestrians feel the robot: "pedsim" as a social-force neighbour only (the DRL-VO fork of pedsim_ros,
+the paper's crowd); "body" also as a solid disc (`robot_body_forces`)"""
 _WALKING, _TO_QUEUE, _IN_QUEUE, _IDLE = 0, 1, 2, 3
 SPAWN_ATTEMPTS = 400
 """places drawn per agent before it is given up"""
@@ -132,14 +137,32 @@ class CrowdConfig:
     spawn_spacing: float = 0.6
     """minimum centre distance between spawned agents, m (at least WALKABLE_RESOLUTION); a crowded spawn box
     grows until they fit"""
+    robot_interaction: str = "pedsim"
+    """how pedestrians feel the robot, one of ROBOT_INTERACTIONS: "pedsim" (a social-force neighbour only,
+    exactly PEDSIM / DRL-VO) or "body" (also the robot's disc as an obstacle: `robot_body_forces`)"""
+    robot_radius: float = 0.3
+    """the robot's disc as the "body" crowd feels it, m (RobotSpec's default radius)"""
+    body_weight: float = 10.0
+    """"body": force factor of the robot's disc (PEDSIM's obstacle weight), m/s^2"""
+    body_sigma: float = 0.1
+    """"body": decay length of the robot-disc force, m (PEDSIM's walls: 0.2; calibrated, see robot_body_forces)"""
+    body_range: float = 1.0
+    """"body": no robot-disc force on pedestrians whose centre is farther than this from the disc, m"""
 
     def __post_init__(self):
+        if not (isinstance(self.robot_interaction, str) and self.robot_interaction in ROBOT_INTERACTIONS):
+            raise ConfigError(f"CrowdConfig.robot_interaction must be one of {', '.join(ROBOT_INTERACTIONS)}, "
+                              f"got {self.robot_interaction!r}")
         non_negative = {"speed_std", "random_weight", "social_weight", "obstacle_weight", "along_wall_weight",
                         "group_gaze_weight", "group_coherence_weight", "group_repulsion_weight",
                         "group_size_lambda", "along_wall_speed", "along_wall_distance", "along_wall_angle",
-                        "group_overlap_distance", "speed_min", "contact_weight"}
+                        "group_overlap_distance", "speed_min", "contact_weight", "body_weight"}
         for f in fields(self):
+            if f.name == "robot_interaction":
+                continue
             v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ConfigError(f"CrowdConfig.{f.name} must be a number, got {v!r}")
             ok = np.isfinite(v) and (v >= 0 if f.name in non_negative else v > 0)
             if not ok:
                 need = "non-negative" if f.name in non_negative else "positive"
@@ -234,6 +257,31 @@ def contact_forces(
     touch = overlap > 0
     push = weight * overlap[touch, None] * diff[touch] / np.maximum(dist[touch], 1e-12)[:, None]
     return _sum_by(i[touch], push, len(positions))
+
+
+def robot_body_forces(
+    positions: np.ndarray, robot_position, config: CrowdConfig, active: np.ndarray | None = None
+) -> np.ndarray:
+    """Weighted force (P, 2) of the robot's disc on every agent (the "body" crowd): PEDSIM's obstacle force
+    with the disc's nearest point as the obstacle point,
+
+        f_i = body_weight * exp(-(d_i - radius) / body_sigma) * (p_i - c) / |p_i - c|,
+        d_i = max(|p_i - c| - robot_radius, 0)      (distance from the disc; 0 inside it),
+
+    c the robot's centre and `radius` PEDSIM's agentRadius (0.35 m), as for walls. It points straight away from
+    the robot's centre, is bounded by body_weight * exp(radius / body_sigma), and is zero for agents farther than
+    body_range from the disc (and for inactive ones, and at the centre itself, where no direction exists).
+
+    positions (P, 2); robot_position (2,); active (P,) bool."""
+    active = np.ones(len(positions), dtype=bool) if active is None else active
+    away = positions - np.asarray(robot_position, dtype=np.float64)[None]  # (P, 2)
+    centre = np.sqrt(away[:, 0] ** 2 + away[:, 1] ** 2)  # (P,)
+    disc = np.maximum(centre - config.robot_radius, 0.0)  # (P,) distance from the disc
+    near = active & (disc <= config.body_range) & (centre > 0)
+    amount = np.zeros(len(positions))
+    amount[near] = config.body_weight * np.exp(-(disc[near] - config.radius) / config.body_sigma)
+    away[near] /= centre[near, None]
+    return np.where(near[:, None], amount[:, None] * away, 0.0)
 
 
 def obstacle_forces(positions: np.ndarray, nearest: tuple, config: CrowdConfig) -> np.ndarray:
@@ -650,6 +698,8 @@ class Crowd:
         if len(self.walls):
             nearest = nearest_walls(self.positions, self.walls)
             accel += obstacle_forces(self.positions, nearest, cfg) + self._along_wall(direction, nearest)
+        if cfg.robot_interaction == "body" and robot_position is not None:
+            accel += robot_body_forces(self.positions, robot_position, cfg, active)
         velocities = self.velocities + dt * accel
         cap = cfg.max_speed_factor * self.desired_speeds
         speed_now = np.linalg.norm(velocities, axis=1)
