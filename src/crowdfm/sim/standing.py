@@ -49,7 +49,8 @@ class StandingTrial:
 
     def as_dict(self) -> dict:
         return {"seed": self.seed, "point": self.point, "position": list(self.position), "skipped": self.skipped,
-                "placed_at": None if self.skipped else self.placed_at, "first_contact": self.first_contact, "min_distance": self.min_distance}
+                "placed_at": None if self.skipped else self.placed_at, "first_contact": self.first_contact,
+                "min_distance": self.min_distance if np.isfinite(self.min_distance) else None}
 
 
 def route_points(path: np.ndarray, count: int) -> np.ndarray:
