@@ -91,11 +91,19 @@ def test_lone_pedestrian_head_on_with_its_waypoint_behind_the_robot(seed):
 
 
 def test_lone_pedestrian_in_a_corridor_passes_the_robot():
-    # a 2 m corridor: PEDSIM's pedestrian squeezes by at 0.29 m centre distance
+    # a 2.5 m corridor (1.1 m beside the robot): PEDSIM's pedestrian squeezes by at 0.44 m centre distance
     wps = [Waypoint("far", 30.0, 20.0, 1.0)]
-    assert closest_approach([(5.0, 20.0)], wps, PEDSIM, corridor=2.0) < CONTACT
-    # PEDSIM's wall force (agentRadius 0.35 m) presses it toward the robot: it passes at 0.57 m (equilibrium)
-    assert closest_approach([(5.0, 20.0)], wps, BODY, corridor=2.0) >= CONTACT + 0.05
+    assert closest_approach([(5.0, 20.0)], wps, PEDSIM, corridor=2.5) < CONTACT
+    assert closest_approach([(5.0, 20.0)], wps, BODY, corridor=2.5) >= CONTACT
+
+
+def test_in_a_2_m_corridor_the_body_crowd_squeezes_by_at_about_contact():
+    # 0.7 m beside the robot, PEDSIM's wall force (agentRadius 0.35 m) and the cushion balance at 0.50 m: the
+    # calibrated crowd is cautious, not untouchable (PEDSIM: 0.29 m)
+    wps = [Waypoint("far", 30.0, 20.0, 1.0)]
+    pedsim = closest_approach([(5.0, 20.0)], wps, PEDSIM, corridor=2.0)
+    body = closest_approach([(5.0, 20.0)], wps, BODY, corridor=2.0)
+    assert pedsim < 0.35 and CONTACT - 0.05 < body < CONTACT + 0.1
 
 
 def test_lone_pedestrian_30_degrees_off_axis():
@@ -106,13 +114,13 @@ def test_lone_pedestrian_30_degrees_off_axis():
     assert closest_approach([start], wps, BODY) >= CONTACT + 0.1
 
 
-@pytest.mark.parametrize("corridor", [None, 2.0])
+@pytest.mark.parametrize("corridor", [None, 2.5])
 def test_three_in_file_do_not_reach_the_robot(corridor):
     starts = [(5.0, 20.0), (4.2, 20.0), (3.4, 20.0)]
     wps = [Waypoint("behind", 15.6, 20.0, 0.3)] if corridor is None else [Waypoint("far", 30.0, 20.0, 1.0)]
     if corridor:
         assert closest_approach(starts, wps, PEDSIM, corridor=corridor) < CONTACT  # today: walked into
-    assert closest_approach(starts, wps, BODY, corridor=corridor) >= CONTACT + (0.05 if corridor else 0.1)
+    assert closest_approach(starts, wps, BODY, corridor=corridor) >= CONTACT + (0.0 if corridor else 0.05)
 
 
 # ----------------------------------------------------------------------------------------------- the force
@@ -185,7 +193,7 @@ def test_standing_trials_pair_the_models_and_count_touches():
     # a corridor with pedestrians walking back and forth through the robot's route
     wps = [Waypoint("w", 3.0, 20.0, 0.5), Waypoint("e", 37.0, 20.0, 0.5)]
     sc = box([AgentCluster(8.0, 20.0, 3, 2.0, 1.0, 0, [("waypoint", "e"), ("waypoint", "w")]),
-              AgentCluster(32.0, 20.0, 3, 2.0, 1.0, 0, [("waypoint", "w"), ("waypoint", "e")])], wps, corridor=2.0)
+              AgentCluster(32.0, 20.0, 3, 2.0, 1.0, 0, [("waypoint", "w"), ("waypoint", "e")])], wps, corridor=2.5)
     kw = dict(seeds=[0], points=2, warmup=1.0, horizon=6.0)
     pedsim, body = standing_trials(sc, PEDSIM, **kw), standing_trials(sc, BODY, **kw)
     assert len(pedsim) == len(body) == 2
@@ -193,9 +201,9 @@ def test_standing_trials_pair_the_models_and_count_touches():
         assert (a.seed, a.point, a.position, a.skipped, a.placed_at) == (b.seed, b.point, b.position, b.skipped,
                                                                          b.placed_at)  # same crowd, same place
     rp, rb = touch_rates(pedsim, (3.0, 6.0)), touch_rates(body, (3.0, 6.0))
-    assert rp[6.0]["touched"] >= 1 and rb[6.0]["touched"] == 0
+    assert rp[6.0]["touched"] == 2 and rb[6.0]["touched"] <= 1  # groups push each other in: cautious, not untouchable
     assert rp[3.0]["touched"] <= rp[6.0]["touched"] and rp[6.0]["trials"] + rp[6.0]["skipped"] == 2
-    assert all(t.min_distance >= CONTACT for t in body if not t.skipped)
+    assert all((t.min_distance < CONTACT) == (t.first_contact is not None) for t in pedsim + body)
     assert standing_trials(sc, PEDSIM, **kw) == pedsim  # deterministic
     with pytest.raises(ConfigError, match="standing_trials horizon must be a positive finite number, got 0"):
         standing_trials(sc, PEDSIM, seeds=[0], horizon=0)

@@ -142,13 +142,13 @@ class CrowdConfig:
     exactly PEDSIM / DRL-VO) or "body" (also the robot's disc as an obstacle: `robot_body_forces`)"""
     robot_radius: float = 0.3
     """the robot's disc as the "body" crowd feels it, m (RobotSpec's default radius)"""
-    body_weight: float = 3.0
+    body_weight: float = 1.0
     """"body": force factor of the robot's disc, m/s^2 (PEDSIM's walls: 10; calibrated, see robot_body_forces)"""
     body_sigma: float = 0.1
     """"body": decay length of the robot-disc force, m (PEDSIM's walls: 0.2; calibrated, see robot_body_forces)"""
     body_range: float = 1.0
     """"body": no robot-disc force on pedestrians whose centre is farther than this from the disc, m (there
-    the calibrated force is 4.5e-3 m/s^2, a twentieth of the random force)"""
+    the calibrated force is 1.5e-3 m/s^2, a sixtieth of the random force)"""
 
     def __post_init__(self):
         if not (isinstance(self.robot_interaction, str) and self.robot_interaction in ROBOT_INTERACTIONS):
@@ -275,13 +275,14 @@ def robot_body_forces(
 
     Calibration (bench/bench_standing.py, tests/sim/test_crowd_body.py): PEDSIM's wall values (weight 10, sigma
     0.2) hold pedestrians 0.9 m from a standing robot and scatter them from a moving one (too lenient: even the
-    straight-to-goal planner succeeds 16/16 in lobby_35). The defaults, weight 3 and sigma 0.1, make it a
-    short-range cushion: 13.4 m/s^2 at contact (0.5 m centre distance), 1.1 at 0.75 m, 0.09 at 1 m; against a
-    pedestrian's full desired force v0 / tau = 2.68 m/s^2 it balances at 0.65 + 0.1 ln(3 / 2.68) = 0.66 m. People
-    who pass at a normal distance barely feel it; PEDSIM's social-force push from the robot still does the
-    avoiding. Weight 1 balances at 0.55 m but loses to PEDSIM's wall force (agentRadius 0.35 m) beside a robot
-    in a 2 m corridor (equilibrium 0.50 m: contact; weight 3: 0.57 m); weight 0.3 is too weak (a standing robot
-    in freiburg_35 is touched within 10 s in 6 of 35 trials, PEDSIM in 10 of 35; weights 1, 3 and 10: 0 of 35).
+    straight-to-goal planner succeeds 16/16 in lobby_35). The defaults, weight 1 and sigma 0.1, make it a
+    short-range cushion: 4.5 m/s^2 at contact (0.5 m centre distance), 0.37 at 0.75 m, 0.03 at 1 m; against a
+    pedestrian's full desired force v0 / tau = 2.68 m/s^2 it balances at 0.65 + 0.1 ln(1 / 2.68) = 0.55 m, so a
+    pedestrian does not walk into the robot, but one pushed by others, or squeezing past it beside a wall
+    (PEDSIM's wall force, agentRadius 0.35 m, balances it at 0.50 m in a 2 m corridor), may touch it, and a
+    robot that drives into people is not dodged. The straight-to-goal planner in lobby_35, seeds 1008-1023:
+    PEDSIM 11/16, weight 1 11/16, weight 3 16/16 (lenient). A standing robot in freiburg_35 touched within 10 s
+    (seeds 100-105, 35 trials): PEDSIM 10, weight 0.3 6, weight 1, 3 or 10 (sigma 0.1 or 0.2) 0.
 
     positions (P, 2); robot_position (2,); active (P,) bool."""
     active = np.ones(len(positions), dtype=bool) if active is None else active
