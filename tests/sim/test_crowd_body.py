@@ -2,6 +2,8 @@
 disc, so that pedestrians do not walk into a standing robot; and the standing-robot measurement."""
 
 import numpy as np
+
+from crowdfm.robot import RobotSpec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -126,23 +128,23 @@ def test_three_in_file_do_not_reach_the_robot(corridor):
 # ----------------------------------------------------------------------------------------------- the force
 def test_body_force_is_finite_bounded_and_zero_beyond_its_range():
     c = BODY
-    r = np.linspace(0.0, c.robot_radius + c.body_range + 1.0, 2001)  # centre distances, including 0
+    r = np.linspace(0.0, RobotSpec().radius + c.body_range + 1.0, 2001)  # centre distances, including 0
     ang = np.linspace(0, 7, len(r))
     p = ROBOT + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (N, 2)
     f = robot_body_forces(p, ROBOT, c)
     mag = np.linalg.norm(f, axis=1)
     assert np.all(np.isfinite(f))
     assert mag.max() <= c.body_weight * np.exp(c.radius / c.body_sigma) * (1 + 1e-12)
-    beyond = r > c.robot_radius + c.body_range
+    beyond = r > RobotSpec().radius + c.body_range
     assert np.all(f[beyond] == 0) and np.all(mag[~beyond & (r > 0)] > 0)
     assert np.all(f[r == 0] == 0)  # no direction at the centre
-    inside = (r > 0) & (r <= c.robot_radius)
+    inside = (r > 0) & (r <= RobotSpec().radius)
     np.testing.assert_allclose(mag[inside], c.body_weight * np.exp(c.radius / c.body_sigma))
-    outside = ~beyond & (r > c.robot_radius)
+    outside = ~beyond & (r > RobotSpec().radius)
     assert np.all(np.diff(mag[outside]) < 0)  # decays with the distance from the disc
     # PEDSIM's obstacle form at the contact distance: weight * exp(-(0.5 - 0.3 - 0.35) / sigma)
     one = robot_body_forces(ROBOT[None] + [[CONTACT, 0.0]], ROBOT, c)[0]
-    np.testing.assert_allclose(one, [c.body_weight * np.exp(-(CONTACT - c.robot_radius - c.radius) / c.body_sigma), 0])
+    np.testing.assert_allclose(one, [c.body_weight * np.exp(-(CONTACT - RobotSpec().radius - c.radius) / c.body_sigma), 0])
     off = robot_body_forces(p, ROBOT, c, active=np.zeros(len(p), dtype=bool))
     assert np.all(off == 0)
 

@@ -47,6 +47,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from crowdfm.errors import ConfigError, CrowdFMError, ScenarioError
+from crowdfm.robot import RobotSpec
 from crowdfm.sim.global_path import OccupancyGrid
 from crowdfm.sim.scenario import GRID_RESOLUTION, MAP_MARGIN, Scenario, check_size, nearest_walls
 
@@ -140,8 +141,6 @@ class CrowdConfig:
     robot_interaction: str = "pedsim"
     """how pedestrians feel the robot, one of ROBOT_INTERACTIONS: "pedsim" (a social-force neighbour only,
     exactly PEDSIM / DRL-VO) or "body" (also the robot's disc as an obstacle: `robot_body_forces`)"""
-    robot_radius: float = 0.3
-    """the robot's disc as the "body" crowd feels it, m (RobotSpec's default radius)"""
     body_weight: float = 1.0
     """"body": force factor of the robot's disc, m/s^2 (PEDSIM's walls: 10; calibrated, see robot_body_forces)"""
     body_sigma: float = 0.1
@@ -261,7 +260,8 @@ def contact_forces(
 
 
 def robot_body_forces(
-    positions: np.ndarray, robot_position, config: CrowdConfig, active: np.ndarray | None = None
+    positions: np.ndarray, robot_position, config: CrowdConfig, active: np.ndarray | None = None,
+    robot_radius: float = RobotSpec().radius,
 ) -> np.ndarray:
     """Weighted force (P, 2) of the robot's disc on every agent (the "body" crowd): PEDSIM's obstacle force
     with the disc's nearest point as the obstacle point,
@@ -284,11 +284,11 @@ def robot_body_forces(
     PEDSIM 11/16, weight 1 11/16, weight 3 16/16 (lenient). A standing robot in freiburg_35 touched within 10 s
     (seeds 100-105, 35 trials): PEDSIM 10, weight 0.3 6, weight 1, 3 or 10 (sigma 0.1 or 0.2) 0.
 
-    positions (P, 2); robot_position (2,); active (P,) bool."""
+    positions (P, 2); robot_position (2,); active (P,) bool; robot_radius: the robot's disc (`RobotSpec.radius`)."""
     active = np.ones(len(positions), dtype=bool) if active is None else active
     away = positions - np.asarray(robot_position, dtype=np.float64)[None]  # (P, 2)
     centre = np.sqrt(away[:, 0] ** 2 + away[:, 1] ** 2)  # (P,)
-    disc = np.maximum(centre - config.robot_radius, 0.0)  # (P,) distance from the disc
+    disc = np.maximum(centre - robot_radius, 0.0)  # (P,) distance from the disc
     near = active & (disc <= config.body_range) & (centre > 0)
     amount = np.zeros(len(positions))
     amount[near] = config.body_weight * np.exp(-(disc[near] - config.radius) / config.body_sigma)
@@ -677,8 +677,9 @@ class Crowd:
         return force
 
     # ------------------------------------------------------------------------------------------- step
-    def step(self, dt: float, robot_position=None, robot_velocity=None) -> None:
-        """Advance the crowd by dt seconds; the robot (world frame position (2,), velocity (2,)) repels."""
+    def step(self, dt: float, robot_position=None, robot_velocity=None, robot_radius: float = RobotSpec().radius) -> None:
+        """Advance the crowd by dt seconds; the robot (world frame position (2,), velocity (2,), body radius)
+        repels."""
         if not (np.isfinite(dt) and dt > 0):
             raise CrowdFMError(f"Crowd.step dt must be a positive finite number, got {dt!r}")
         for name, value in (("robot_position", robot_position), ("robot_velocity", robot_velocity)):
@@ -711,7 +712,7 @@ class Crowd:
             nearest = nearest_walls(self.positions, self.walls)
             accel += obstacle_forces(self.positions, nearest, cfg) + self._along_wall(direction, nearest)
         if cfg.robot_interaction == "body" and robot_position is not None:
-            accel += robot_body_forces(self.positions, robot_position, cfg, active)
+            accel += robot_body_forces(self.positions, robot_position, cfg, active, robot_radius)
         velocities = self.velocities + dt * accel
         cap = cfg.max_speed_factor * self.desired_speeds
         speed_now = np.linalg.norm(velocities, axis=1)

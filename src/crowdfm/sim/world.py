@@ -133,7 +133,8 @@ class World:
             raise CrowdFMError(f"action must be finite, got v={v!r}, omega={omega!r}")
         dt = self.config.dt
         for _ in range(self.config.substeps):
-            self.crowd.step(dt, robot_position=self.robot.position.copy(), robot_velocity=self.robot.velocity_world)
+            self.crowd.step(dt, robot_position=self.robot.position.copy(), robot_velocity=self.robot.velocity_world,
+                            robot_radius=self.config.robot.radius)
             self.robot.step(v, omega, dt)
             self.time += dt
             self._record()
