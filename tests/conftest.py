@@ -8,3 +8,19 @@ if _threads:
     import torch
 
     torch.set_num_threads(int(_threads))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """One local Ray instance of two CPUs for every Ray test of the session (Ray's start takes ~17 s on two cores,
+    much more on loaded ones); skipped when Ray is not installed."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'crowdfm[ray]'): the Ray path is untested")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False)
+    yield ray
+    if started:
+        ray.shutdown()

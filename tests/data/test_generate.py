@@ -238,19 +238,12 @@ def test_no_labelled_state_in_a_shard_is_an_error(tmp_path, monkeypatch):
 
 @needs_sim
 @pytest.mark.slow
-def test_ray_tasks_give_the_same_samples(tmp_path):
+@pytest.mark.timeout(900)  # Ray's start: bounded, but slow on a loaded machine
+def test_ray_tasks_give_the_same_samples(tmp_path, ray_local):
     """Ray tasks on a local instance (two CPUs) reproduce the in-process samples; skipped without Ray."""
-    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'crowdfm[ray]'): the Ray path is untested")
     cfg = GenerateConfig(**TINY)
     generate(tmp_path / "a", 3, cfg, workers=0, progress=False)
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False)
-    try:
-        run = generate(tmp_path / "b", 3, cfg, workers=2, progress=False, ray="local")
-    finally:
-        if started:
-            ray.shutdown()
+    run = generate(tmp_path / "b", 3, cfg, workers=2, progress=False, ray="local")
     assert run["executor"] == "ray"
     (na, a), (nb, b) = _columns(tmp_path / "a"), _columns(tmp_path / "b")
     assert na == nb

@@ -288,19 +288,12 @@ def test_the_process_pool_gives_identical_episode_files(tiny_bench, tmp_path):
 
 
 @pytest.mark.slow
-def test_ray_gives_identical_episode_files(tiny_bench, tmp_path):
+@pytest.mark.timeout(900)  # Ray's start: bounded, but slow on a loaded machine
+def test_ray_gives_identical_episode_files(tiny_bench, tmp_path, ray_local):
     """The same sweep as Ray tasks on a local Ray instance of two CPUs: the in-process run's files, which the
-    process pool gives too (above). Ray's start (about 17 s on two busy cores) is most of this test's time."""
-    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'crowdfm[ray]'): the Ray path is untested")
+    process pool gives too (above). Ray's start (about 17 s on two busy cores) is most of the Ray tests' time."""
     out, sweep = tiny_bench
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=2, include_dashboard=False)
-    try:
-        assert B.bench(out=str(tmp_path / "ray"), sweep=str(sweep), ray="local") == 0
-    finally:
-        if started:
-            ray.shutdown()
+    assert B.bench(out=str(tmp_path / "ray"), sweep=str(sweep), ray="local") == 0
     _same(_episode_files(out), _episode_files(tmp_path / "ray"))
     assert json.loads((tmp_path / "ray" / "bench.json").read_text())["command"].endswith("--ray local")
 
