@@ -60,6 +60,7 @@ _LAZY: dict[str, str] = {
     "dwa": "crowdfm.planning.baselines.dwa",
     "sfm": "crowdfm.planning.baselines.sfm",
     "orca": "crowdfm.planning.baselines.orca",
+    "cohan": "crowdfm.planning.baselines.cohan",
     "cem": "crowdfm.planning.cem",
     "cfm": "crowdfm.planning.crowdfm_planner",
     "cfm-noguide": "crowdfm.planning.crowdfm_planner",

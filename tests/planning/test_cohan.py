@@ -1,0 +1,372 @@
+"""Planner "cohan" (CoHAN 2.0's human-aware TEB): every edge's residual and Jacobian against finite differences,
+the assembled sparse problem, band resizing, the band on an empty corridor, a head-on human in closed loop, the
+mode machine on scripted situations, odd observations and the config's checks."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crowdfm.errors import ConfigError, CrowdFMError
+from crowdfm.observation import Observation
+from crowdfm.planning.base import available_planners, make_planner
+from crowdfm.planning.baselines import teb_edges as te
+from crowdfm.planning.baselines.cohan import (
+    Band, CoHANConfig, CoHANPlanner, Mode, ModeMachine, Scene, TEBOptimizer, auto_resize, straight_band,
+)
+from crowdfm.planning.controller import Controller
+from crowdfm.sim.robot import Robot
+from crowdfm.trajectory import DEFAULT_BASIS
+
+EPS = 0.01
+
+
+def make_obs(points=(), peds=(), subgoal=(3.0, 0.0), v=0.0) -> Observation:
+    obs = Observation.empty(goal=subgoal, velocity=(v, 0.0))
+    points, peds = np.asarray(points, np.float32).reshape(-1, 2), np.asarray(peds, np.float32).reshape(-1, 4)
+    obs.points[: len(points)], obs.points_mask[: len(points)] = points, True
+    obs.peds[: len(peds)], obs.peds_mask[: len(peds)] = peds, True
+    return obs
+
+
+# --- edges against finite differences ---------------------------------------------------------------------------
+
+
+def _segment(rng, E, step=0.15):
+    """(E, 6) consecutive poses a short random step apart (headings near the step's direction or not)."""
+    p1 = rng.uniform(-3, 3, (E, 2))
+    p2 = p1 + rng.normal(0, step, (E, 2))
+    return np.concatenate([p1, rng.uniform(-np.pi, np.pi, (E, 1)), p2, rng.uniform(-np.pi, np.pi, (E, 1))], 1)
+
+
+def _values(name, rng, E):
+    """Random gathered values (E, K) and constants for the edge `name`."""
+    dt = lambda: rng.uniform(0.05, 0.3, (E, 1))  # noqa: E731
+    if name == "velocity":
+        return np.concatenate([_segment(rng, E), dt()], 1), dict(v_max=0.7, v_back=0.4, w_max=1.2, eps=EPS)
+    if name == "nominal_velocity":
+        return np.concatenate([_segment(rng, E), dt()], 1), dict(nominal=0.8)
+    if name == "acceleration":
+        a, b = _segment(rng, E), _segment(rng, E)
+        b[:, :3] = a[:, 3:]
+        return np.concatenate([a, b[:, 3:], dt(), dt()], 1), dict(acc_max=0.3, alpha_max=0.4, eps=EPS)
+    if name == "acceleration_start":
+        return np.concatenate([_segment(rng, E), dt()], 1), dict(v0=0.4, w0=-0.2, acc_max=0.3, alpha_max=0.4, eps=EPS)
+    if name == "time_optimal":
+        return dt(), {}
+    if name in ("shortest_path", "kinematics"):
+        return _segment(rng, E), {}
+    if name == "via_point":
+        return _segment(rng, E)[:, :3], dict(points=rng.uniform(-3, 3, (E, 2)))
+    if name == "obstacle":
+        v = _segment(rng, E)[:, :3]
+        return v, dict(points=v[:, :2] + rng.normal(0, 0.5, (E, 2)), radius=0.34, min_dist=0.2, eps=EPS)
+    if name == "safety":
+        v = _segment(rng, E, step=0.8)
+        return v, dict(radius=0.64, min_dist=0.6, eps=EPS)
+    if name == "relative_velocity":
+        r, h = _segment(rng, E), _segment(rng, E)
+        h[:, :2] = r[:, :2] + rng.normal(0, 1.0, (E, 2))
+        h[:, 3:5] = h[:, :2] + rng.normal(0, 0.15, (E, 2))
+        return np.concatenate([r, dt(), h, dt()], 1), dict(threshold=1.5, eps=EPS)
+    if name == "visibility":
+        v = _segment(rng, E, step=0.7)
+        v[:, 5] = v[:, 2] + rng.uniform(-1.4, 1.4, E)  # headings mostly agree
+        return v, dict(fov=np.pi / 2, threshold=2.5, eps=EPS)
+    raise KeyError(name)
+
+
+EDGES = {"velocity": te.edge_velocity, "nominal_velocity": te.edge_nominal_velocity, "acceleration": te.edge_acceleration,
+         "acceleration_start": te.edge_acceleration_start, "time_optimal": te.edge_time_optimal,
+         "shortest_path": te.edge_shortest_path, "kinematics": te.edge_kinematics, "via_point": te.edge_via_point,
+         "obstacle": te.edge_obstacle, "safety": te.edge_safety, "relative_velocity": te.edge_relative_velocity,
+         "visibility": te.edge_visibility}
+
+
+@pytest.mark.parametrize("name", sorted(EDGES))
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=20, deadline=None)
+def test_edge_jacobian_matches_finite_differences(name, seed):
+    """Central differences of each residual against the analytic Jacobian, wherever the edge is smooth around
+    the point (a penalty switching on or off between x - h and x + h is a kink: those entries are skipped, and
+    at least half of them must be checkable)."""
+    rng = np.random.default_rng(seed)
+    v, kw = _values(name, rng, 16)
+    fn, h = EDGES[name], 1e-6
+    e, J = fn(v, **kw)
+    assert e.shape == J.shape[:2] and J.shape == (16, e.shape[1], v.shape[1]) and np.all(np.isfinite(J))
+    checked = total = 0
+    for k in range(v.shape[1]):
+        vp, vm = v.copy(), v.copy()
+        vp[:, k] += h
+        vm[:, k] -= h
+        (ep, Jp), (em, Jm) = fn(vp, **kw), fn(vm, **kw)
+        fd = (ep - em) / (2 * h)  # (E, R)
+        smooth = np.abs(Jp[:, :, k] - Jm[:, :, k]) <= 1e-3 * (1 + np.abs(J[:, :, k]))
+        np.testing.assert_allclose(J[:, :, k][smooth], fd[smooth], rtol=1e-4, atol=1e-5)
+        checked, total = checked + smooth.sum(), total + smooth.size
+    assert checked >= total / 2
+
+
+def test_penalties_match_teb():
+    x = np.array([-1.0, -0.5, 0.0, 0.5, 0.695, 1.0])
+    val, _ = te.bound_to_interval(x, -0.4, 0.7, 0.01)
+    np.testing.assert_allclose(val, [0.61, 0.11, 0.0, 0.0, 0.005, 0.31])
+    val, d = te.bound_from_below_quad(np.array([0.0, 0.5, 0.7]), 0.6, 0.01)
+    np.testing.assert_allclose(val, [0.61**2 + 0.61, 0.11**2 + 0.11, 0.0])
+    np.testing.assert_allclose(d, [-2.22, -1.22, 0.0])
+    val, _ = te.bound_from_above(np.array([1.0, 2.0]), 1.5, 0.01)
+    np.testing.assert_allclose(val, [0.0, 0.51])
+
+
+def _dual_problem(rng):
+    cfg = CoHANConfig()
+    robot = straight_band([0, 0, 0], [3, 0.3, 0.1], 0.0875, 0.7, 1.2)
+    humans = [straight_band([4, 1, np.pi], [-0.5, 0, np.pi], 0.16, 1.3, 1.1),
+              straight_band([1.5, -0.8, 2.0], [-0.5, 0, 2.5], 0.16, 1.3, 1.1)]
+    bands = [auto_resize(b, cfg.dt_ref, cfg.dt_hysteresis, 3, 100) for b in [robot] + humans]
+    for b in bands:  # jitter the inner poses so that edges are active
+        b.poses[1:-1] += rng.normal(0, 0.05, b.poses[1:-1].shape)
+    scene = Scene(points=rng.uniform(-1, 4, (40, 2)), agents=np.array([[4, 1, -1, 0], [1.5, -0.8, -0.5, 0.5]]),
+                  agent_goals=np.array([[-0.5, 0], [-0.5, 0]]), dynamic=np.array([[2.0, 1.5, 0.0, -0.8]]), v0=0.3)
+    return TEBOptimizer(cfg).problem(bands, scene)
+
+
+def test_problem_jacobian_matches_finite_differences_and_cost_is_teb_cost():
+    prob = _dual_problem(np.random.default_rng(3))
+    names = {t.name for t in prob.terms}
+    assert {"velocity", "nominal_velocity", "acceleration", "acceleration_start", "time_optimal", "shortest_path", "kinematics",
+            "via_point", "obstacle", "safety", "relative_velocity", "visibility"} <= names
+    x = prob.z[prob.free]
+    J = prob.jacobian(x).toarray()
+    assert J.shape == (prob.num_residuals, len(x)) and prob.sparsity.nnz < 0.1 * J.size  # sparse
+    h, checked = 1e-6, 0
+    for k in np.random.default_rng(0).choice(len(x), 60, replace=False):
+        xp, xm = x.copy(), x.copy()
+        xp[k] += h
+        xm[k] -= h
+        fd = (prob.residuals(xp) - prob.residuals(xm)) / (2 * h)
+        Jp, Jm = prob.jacobian(xp).toarray()[:, k], prob.jacobian(xm).toarray()[:, k]
+        smooth = np.abs(Jp - Jm) <= 1e-3 * (1 + np.abs(J[:, k]))
+        np.testing.assert_allclose(J[smooth, k], fd[smooth], rtol=1e-4, atol=1e-5)
+        checked += smooth.mean()
+    assert checked > 0.9 * 60
+    # sum of squared residuals = sum over edges of w e^2 (TEB's cost)
+    r = prob.residuals(x)
+    z = prob.state(x)
+    teb = sum(float((t.weights * t.fn(z[t.index], **t.kwargs)[0] ** 2).sum()) for t in prob.terms)
+    assert float(r @ r) == pytest.approx(teb, rel=1e-12)
+    assert sum(prob.costs(x).values()) == pytest.approx(teb, rel=1e-12)
+
+
+def _dt_slots(prob):
+    """Indices into z of the time steps: what the time-optimal edges read."""
+    return next(t.index.ravel() for t in prob.terms if t.name == "time_optimal")
+
+
+def test_levenberg_marquardt_lowers_the_cost_and_matches_trf():
+    prob = _dual_problem(np.random.default_rng(4))
+    x0 = prob.z[prob.free]
+    lower = np.where(np.isin(np.flatnonzero(prob.free), _dt_slots(prob)), 0.01, -np.inf)
+    x, stats = te.levenberg_marquardt(prob, x0, lower, 30)
+    r0 = prob.residuals(x0)
+    assert stats["cost"] < 0.2 * float(r0 @ r0) and np.all(x >= lower) and stats["iterations"] > 5
+    from scipy.optimize import least_squares
+    trf = least_squares(prob.residuals, np.maximum(x0, lower + 1e-9), jac=prob.jacobian, bounds=(lower, np.inf), method="trf", max_nfev=30)
+    assert 0.33 < stats["cost"] / (2 * trf.cost) < 3.0  # the two solvers reach costs of one order
+
+
+# --- bands --------------------------------------------------------------------------------------------------------
+
+
+def test_auto_resize_keeps_ends_and_time_and_brings_steps_to_dt_ref():
+    band = straight_band([0, 0, 0], [3, 1, 0.3], 0.5, 0.7, 1.2)  # coarse: steps of ~0.75 s
+    out = auto_resize(band, 0.125, 0.0125, 3, 100)
+    np.testing.assert_allclose(out.poses[[0, -1]], band.poses[[0, -1]])
+    assert out.dts.sum() == pytest.approx(band.dts.sum())
+    assert np.all(np.abs(out.dts[:-1] - 0.125) <= 0.0125 + 1e-9) and out.dts[-1] <= 0.25
+    fine = straight_band([0, 0, 0], [3, 0, 0], 0.02, 0.7, 1.2)  # steps of ~0.03 s: merged
+    out = auto_resize(fine, 0.125, 0.0125, 3, 100)
+    assert len(out.poses) < len(fine.poses) / 3 and out.dts.sum() == pytest.approx(fine.dts.sum())
+
+
+def corridor(length=8.0, half_width=1.5):
+    xs = np.arange(-1.0, length, 0.16)
+    return np.concatenate([np.stack([xs, np.full_like(xs, s * half_width)], 1) for s in (-1, 1)])
+
+
+def test_empty_corridor_band_is_straight_and_time_optimal_at_the_speed_limit():
+    pts = corridor()
+    pts = pts[np.argsort(np.hypot(*pts.T))][:100]
+    planner = make_planner("cohan")
+    plan = planner.plan(make_obs(points=pts, subgoal=(3.0, 0.0), v=0.7))
+    band, dts = plan.info["band"], plan.info["band_dts"]
+    assert plan.info["mode"] == "single" and plan.safe
+    assert np.abs(band[:, 1]).max() < 1e-3 and np.abs(band[:, 2]).max() < 1e-3  # straight, heading along it
+    seg = np.concatenate([band[:-1], band[1:], dts[:, None]], 1)
+    speed, _ = te.signed_speed(seg)  # TEB's own speed measure, the one its velocity edge bounds
+    assert np.all(np.abs(speed - (0.7 - EPS)) < 0.015), speed
+    assert np.all(np.abs(dts - 0.125) <= 0.0125 + 1e-9)  # resized to dt_ref
+    assert plan.command[0] == pytest.approx(0.7) and abs(plan.command[1]) < 1e-6  # at the limit, straight
+    # the plan's trajectory is the band in time, held at its end
+    np.testing.assert_allclose(plan.waypoints[-1], [3.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(plan.waypoints, DEFAULT_BASIS.positions(plan.coeffs))
+
+
+def test_band_bends_around_an_obstacle_on_the_straight_line():
+    ring = np.array([1.5, 0.2]) + 0.2 * np.stack([np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)], 1)
+    plan = make_planner("cohan").plan(make_obs(points=ring, subgoal=(3.0, 0.0), v=0.5))
+    band = plan.info["band"]
+    clearance = np.hypot(*(band[:, None, :2] - ring[None]).transpose(2, 0, 1)).min()
+    assert clearance > 0.34 + 0.1, clearance  # off the line, beyond the footprint
+    assert band[:, 1].min() < -0.3  # around the side away from the obstacle's centre
+    # (within ~0.1 m of dead on the line, 32 iterations from the straight initial band do not get it round:
+    # TEB's local minimum, which its homotopy planning, not enabled in CoHAN's configuration, exists for)
+
+
+# --- closed loop --------------------------------------------------------------------------------------------------
+
+
+def drive(peds_world, goal=(6.0, 0.0), steps=80, v0=0.7):
+    """The planner through the controller on a Robot among constant-velocity pedestrians (like
+    tests/planning/test_baselines.drive). Returns (distance to goal, min centre distance, lateral offsets (T,))."""
+    planner, controller, robot = make_planner("cohan"), Controller(), Robot()
+    robot.v = v0
+    goal, peds = np.asarray(goal, float), np.asarray(peds_world, float).reshape(-1, 4).copy()
+    min_ped, lateral = np.inf, []
+    for _ in range(steps):
+        c, s = np.cos(robot.pose[2]), np.sin(robot.pose[2])
+        rot = np.array([[c, -s], [s, c]])
+        rel_goal = (goal - robot.position) @ rot
+        dist = np.linalg.norm(rel_goal)
+        if dist < 0.3:
+            break
+        ego = np.concatenate([(peds[:, :2] - robot.position) @ rot, peds[:, 2:] @ rot], 1)
+        obs = make_obs((), ego, subgoal=rel_goal * min(1.0, 3.0 / dist), v=robot.v)
+        robot.step(*controller.command(planner.plan(obs)), 0.1)
+        peds[:, :2] += 0.1 * peds[:, 2:]
+        min_ped = min(min_ped, np.linalg.norm(peds[:, :2] - robot.position, axis=1).min())
+        lateral.append(robot.position[1] - peds[0, 1])
+    return float(np.linalg.norm(goal - robot.position)), float(min_ped), np.array(lateral)
+
+
+def test_head_on_human_bands_pass_on_opposite_sides():
+    """One cycle, a human 3 m ahead walking at the robot: the joint optimum has the robot's band on one side
+    and the human's on the other (CoHAN's cooperative plan), the bands apart at every common index."""
+    plan = make_planner("cohan").plan(make_obs(peds=[[3.0, 0.05, -0.8, 0.0]], subgoal=(3.0, 0.0), v=0.7))
+    band, human = plan.info["band"], plan.info["human_bands"][0]
+    assert plan.info["mode"] == "dual"
+    assert band[:, 1].min() < -0.15 and band[:, 1].max() < 0.01  # the robot right
+    assert human[:, 1].max() > 0.15 and human[:, 1].min() > -0.01  # the human left
+    assert plan.command[1] < 0  # turning right now
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="CoHAN's joint plan expects the human to make room (their band moves "
+                   "~0.4 m, the robot's ~0.2 m) and its robot-human safety edges only start at 2 m: against a "
+                   "constant-velocity human that never yields the closed loop comes to 0.38-0.44 m (a collision)")
+def test_closed_loop_head_on_constant_velocity_human_kept_at_0_6_m():
+    to_goal, to_ped, lateral = drive([[6.0, 0.05, -0.8, 0.0]], steps=50)
+    assert to_ped >= 0.6, to_ped
+
+
+# --- modes --------------------------------------------------------------------------------------------------------
+
+
+def test_mode_machine_on_scripted_situations():
+    cfg = CoHANConfig()
+    m = ModeMachine(cfg)
+    assert m.update(0.5, 0.0, np.inf, np.inf) is Mode.SINGLE  # nobody
+    assert m.update(0.5, 0.0, 6.0, 6.0) is Mode.DUAL  # a moving visible human within 10 m
+    assert m.update(0.5, 0.0, 11.0, 11.0) is Mode.SINGLE  # beyond 10 m
+    assert m.update(0.5, 0.0, 2.0, np.inf) is Mode.SINGLE  # near, but not moving (or not visible)
+    # stuck near a human: 2 s of history with < 0.12 m progress
+    m.reset()
+    modes = [m.update(0.0, 0.0, 2.0, 2.0) for _ in range(21)]
+    assert modes[:19] == [Mode.DUAL] * 19 and modes[20] is Mode.VELOBS  # the trail is full after 20 cycles
+    m.reset()
+    modes = [m.update(0.05, 0.0, 2.0, 2.0) for _ in range(25)]  # 0.1 m in 2 s: still no progress
+    assert Mode.VELOBS in modes
+    m.reset()
+    assert all(m.update(0.3, 0.0, 2.0, 2.0) is Mode.DUAL for _ in range(30))  # moving: never stuck
+    m.reset()
+    assert all(m.update(0.0, 0.0, 3.0, np.inf) is Mode.SINGLE for _ in range(30))  # stuck, nobody within 2.5 m
+    # blocked: 20 stuck cycles in a row -> backoff, which lasts backoff_time when the robot does not move
+    m.reset()
+    modes = [m.update(0.0, 0.0, 2.0, 2.0) for _ in range(40)]
+    first = modes.index(Mode.VELOBS)
+    assert modes[first:first + 19] == [Mode.VELOBS] * 19 and modes[first + 19] is Mode.BACKOFF
+    more = [m.update(0.0, 0.0, 2.0, 2.0) for _ in range(40)]
+    assert (modes + more).count(Mode.BACKOFF) == round(cfg.backoff_time / cfg.control_dt)
+    after = more[more.index(Mode.DUAL):] + [m.update(0.0, 0.0, 2.0, 2.0) for _ in range(20)]
+    assert after[:19] == [Mode.DUAL] * 19  # then planning resumes with a fresh 2 s history
+    # backoff ends early once the robot has reversed backoff_distance
+    m.reset()
+    for _ in range(40):
+        mode = m.update(0.0, 0.0, 2.0, 2.0)
+    assert mode is Mode.BACKOFF
+    steps = 0
+    while m.update(-0.4, 0.0, 2.0, 2.0) is Mode.BACKOFF:
+        steps += 1
+    assert steps == 12  # 0.04 m a cycle: the 13th cycle has reversed 0.52 >= 0.5 m
+
+
+def test_planner_modes_follow_the_observation():
+    planner = make_planner("cohan")
+    assert planner.plan(make_obs(v=0.5)).info["mode"] == "single"
+    dual = planner.plan(make_obs(peds=[[4.0, 0.5, -1.0, 0.0]], v=0.5))
+    assert dual.info["mode"] == "dual" and len(dual.info["human_bands"]) == 1
+    hb = dual.info["human_bands"][0]
+    np.testing.assert_allclose(hb[-1, :2], [-0.5, 0.0], atol=1e-9)  # predicted to a point behind the robot
+    behind = planner.plan(make_obs(peds=[[-3.0, 0.5, 1.0, 0.0]], v=0.5))
+    assert behind.info["mode"] == "single"  # not in the front half-plane
+    planner.reset()
+    standing = make_obs(peds=[[1.5, 0.8, 0.0, 0.0]], v=0.0)
+    modes = [planner.plan(standing).info["mode"] for _ in range(22)]
+    assert modes[-1] == "velobs"  # not moving for 2 s beside a human (commands stay ~0: v is 0)
+
+
+# --- robustness and config ----------------------------------------------------------------------------------------
+
+
+def test_odd_observations_give_finite_commands_within_limits():
+    planner, cfg = make_planner("cohan"), CoHANConfig()
+    cases = [make_obs(v=0.0), make_obs(subgoal=(0.05, 0.0)), make_obs(subgoal=(-2.0, 1.0), v=0.3),
+             make_obs(points=[[np.nan, 0.0], [0.5, np.inf]], peds=[[np.nan, 1.0, 0.0, 0.0], [2.0, 0.0, np.inf, 0.0]]),
+             make_obs(points=[[0.2, 0.0]], v=0.4),  # a point inside the footprint
+             make_obs(peds=[[0.3, 0.0, -1.0, 0.0], [0.35, 0.05, -1.0, 0.0]], v=0.4)]  # humans on top of the robot
+    for obs in cases:
+        planner.reset()
+        plan = planner.plan(obs)
+        assert np.all(np.isfinite(plan.coeffs)) and np.all(np.isfinite(plan.waypoints))
+        if plan.command is not None:
+            v, w = plan.command
+            assert np.isfinite(v) and np.isfinite(w)
+            assert abs(v - float(obs.velocity[0])) <= cfg.acc_lim_x * cfg.control_dt + 1e-9
+            assert abs(w) <= cfg.acc_lim_theta * cfg.control_dt + 1e-9  # from a zero turn rate
+            assert 0.0 <= v <= cfg.max_vel_x  # the default robot cannot reverse
+    clean = make_obs(points=[[1.5, 0.3]], peds=[[3.0, 1.0, -0.5, 0.0]], v=0.4)
+    dirty = make_obs(points=[[1.5, 0.3], [np.nan, 0.0]], peds=[[3.0, 1.0, -0.5, 0.0], [1.0, np.nan, 0.0, 0.0]], v=0.4)
+    a, b = make_planner("cohan").plan(clean), make_planner("cohan").plan(dirty)
+    assert a.command == b.command
+    bad = make_obs(v=0.5)
+    bad.velocity[0] = np.nan
+    with pytest.raises(CrowdFMError, match="velocity"):
+        planner.plan(bad)
+
+
+@pytest.mark.parametrize("field, value", [("max_vel_x", 0.0), ("acc_lim_x", float("nan")), ("inner_iterations", 0),
+                                          ("weight_obstacle", -1.0), ("dt_hysteresis", 0.2), ("solver", "ipopt"),
+                                          ("num_agents", 9), ("fov", 200.0)])
+def test_bad_config_names_the_field_and_value(field, value):
+    with pytest.raises(ConfigError, match=f"CoHANConfig.{field}.*{value}"):
+        CoHANConfig(**{field: value})
+
+
+def test_registered_and_commands_respect_the_robot():
+    assert "cohan" in available_planners()
+    assert isinstance(make_planner("cohan"), CoHANPlanner)
+    from crowdfm.robot import RobotSpec
+    slow = CoHANPlanner(CoHANConfig(robot=RobotSpec(v_max=0.3)))
+    assert slow.plan(make_obs(v=0.3)).command[0] <= 0.3
+    assert isinstance(Band(np.zeros((2, 3)), np.ones(1)).times, np.ndarray)
