@@ -185,7 +185,7 @@ def test_auto_resize_keeps_ends_and_time_and_brings_steps_to_dt_ref():
     np.testing.assert_allclose(out.poses[[0, -1]], band.poses[[0, -1]])
     assert out.dts.sum() == pytest.approx(band.dts.sum())
     assert np.all(np.abs(out.dts[:-1] - 0.125) <= 0.0125 + 1e-9) and out.dts[-1] <= 0.25
-    fine = straight_band([0, 0, 0], [3, 0, 0], 0.02, 0.7, 1.2)  # steps of ~0.03 s: merged
+    fine = straight_band([0, 0, 0], [3, 0, 0], 0.02, 0.7, 1.2, max_samples=500)  # steps of ~0.03 s: merged
     out = auto_resize(fine, 0.125, 0.0125, 3, 100)
     assert len(out.poses) < len(fine.poses) / 3 and out.dts.sum() == pytest.approx(fine.dts.sum())
 

@@ -178,6 +178,9 @@ class CoHANConfig:
     weight_agent_robot_rel_vel: float = 5.0
     weight_agent_robot_visibility: float = 5.0
     # modes
+    local_range: float = 7.5
+    """m: a subgoal farther than this is pulled in along its direction (TEB plans inside the local costmap,
+    15 x 15 m in their local_costmap_params.yaml)"""
     xy_goal_tolerance: float = 0.2
     """m: a subgoal this near stops the robot (PARAMS xy_goal_tolerance)"""
     moving_speed: float = 0.1
@@ -254,12 +257,12 @@ class Band:
 
 
 def straight_band(start: np.ndarray, goal: np.ndarray, spacing: float, v_max: float, w_max: float,
-                  min_samples: int = 3) -> Band:
+                  min_samples: int = 3, max_samples: int = 100) -> Band:
     """TEB's initTrajectoryToGoal on a straight path: poses every ~`spacing` m from start (x, y, theta) to goal
     (x, y, theta), intermediate headings along the line, each time step what the speed / turn limit needs."""
     start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
     length = float(np.hypot(*(goal[:2] - start[:2])))
-    n = max(min_samples, int(math.ceil(length / spacing)) + 1)
+    n = min(max(min_samples, int(math.ceil(length / spacing)) + 1), max_samples)
     s = np.linspace(0.0, 1.0, n)
     poses = np.empty((n, 3))
     poses[:, :2] = start[:2] + s[:, None] * (goal[:2] - start[:2])
@@ -625,6 +628,9 @@ class CoHANPlanner:
         info: dict = {"mode": mode.value}
         times = self.basis.times
         subgoal = obs.subgoal.astype(np.float64)
+        reach = float(np.hypot(*subgoal))
+        if reach > cfg.local_range:
+            subgoal = subgoal * (cfg.local_range / reach)
         if mode is Mode.BACKOFF or np.hypot(*subgoal) < cfg.xy_goal_tolerance:
             target = -cfg.backoff_speed if mode is Mode.BACKOFF else 0.0
             v, w = self._limit(target, 0.0, v0)
@@ -636,12 +642,12 @@ class CoHANPlanner:
         scene = self.scene(obs, mode)
         spacing = cfg.dt_ref * cfg.max_vel_x
         bands = [straight_band([0.0, 0.0, 0.0], [*subgoal, math.atan2(subgoal[1], subgoal[0])], spacing,
-                               cfg.max_vel_x, cfg.max_vel_theta, cfg.min_samples)]
+                               cfg.max_vel_x, cfg.max_vel_theta, cfg.min_samples, cfg.max_samples)]
         for agent, goal in zip(scene.agents, scene.agent_goals):
             heading = math.atan2(goal[1] - agent[1], goal[0] - agent[0])
             bands.append(straight_band([agent[0], agent[1], heading], [goal[0], goal[1], heading],
                                        cfg.dt_ref * cfg.max_agent_vel_x, cfg.max_agent_vel_x, cfg.max_agent_vel_theta,
-                                       cfg.min_samples))
+                                       cfg.min_samples, cfg.max_samples))
         try:
             with np.errstate(all="ignore"):
                 bands, solver = self.optimizer.optimize(bands, scene)
