@@ -50,7 +50,6 @@ feasibility check. Humans: only the 5 nearest tracks are used (the lab's PEDSIM 
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 from collections import deque
@@ -557,14 +556,6 @@ class TEBOptimizer:
 # --- the planner ------------------------------------------------------------------------------------------------
 
 
-def _velocity_plan(path, command, basis, obs, robot, feasible, **extra) -> Plan:
-    """The shared `velocity_plan`: with `Plan.safe` from `selection.plan_safety` where that exists (its
-    signature takes the observation and the robot), else `safe` = the planner's own verdict."""
-    if "obs" in inspect.signature(velocity_plan).parameters:
-        return velocity_plan(path, command, basis, obs, robot, feasible=feasible, **extra)
-    return velocity_plan(path, command, basis, safe=feasible, **extra)
-
-
 @register_planner("cohan")
 class CoHANPlanner:
     name = "cohan"
@@ -637,7 +628,7 @@ class CoHANPlanner:
             self._omega = w
             left = cfg.backoff_distance if mode is Mode.BACKOFF else 0.0
             path = np.stack([np.clip(v * times, -left, left), np.zeros_like(times)], 1)
-            return _velocity_plan(path, (v, w), self.basis, obs, robot, True,
+            return velocity_plan(path, (v, w), self.basis, obs, robot, feasible=True,
                                   timings={"total": (time.perf_counter() - start) * 1e3}, info=info)
         scene = self.scene(obs, mode)
         spacing = cfg.dt_ref * cfg.max_vel_x
@@ -660,7 +651,7 @@ class CoHANPlanner:
             self._omega = w
             t = np.minimum(times, max(v0, 0.0) / cfg.acc_lim_x)
             path = np.stack([max(v0, 0.0) * t - 0.5 * cfg.acc_lim_x * t**2, np.zeros_like(t)], 1)
-            return _velocity_plan(path, None, self.basis, obs, robot, False,
+            return velocity_plan(path, None, self.basis, obs, robot, feasible=False,
                                   timings={"total": (time.perf_counter() - start) * 1e3}, info=info)
         band = bands[0]
         ds = band.poses[1, :2] - band.poses[0, :2]
@@ -673,5 +664,5 @@ class CoHANPlanner:
         path = np.stack([np.interp(times, t, band.poses[:, 0]), np.interp(times, t, band.poses[:, 1])], 1)  # (N, 2)
         info.update(band=band.poses.copy(), band_dts=band.dts.copy(), human_bands=[b.poses.copy() for b in bands[1:]],
                     band_command=(v_band, w_band))
-        return _velocity_plan(path, (v, w), self.basis, obs, robot, True,
+        return velocity_plan(path, (v, w), self.basis, obs, robot, feasible=True,
                               timings={"total": (time.perf_counter() - start) * 1e3}, info=info)
