@@ -22,16 +22,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from crowdfm.errors import ScenarioError  # noqa: E402
-from crowdfm.eval.runner import simulate_episode  # noqa: E402
+from timing import drive_cycles  # noqa: E402
 from crowdfm.planning.baselines.cohan import CoHANConfig, CoHANPlanner  # noqa: E402
-from crowdfm.sim.scenario import load_scenario  # noqa: E402
-from crowdfm.sim.world import World, WorldConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 BUDGET_MS = 100.0
@@ -57,14 +54,7 @@ class ModeRecorder:
 
 def run_world(world_name: str, cycles: int, seed: int, solver: str) -> dict:
     recorder = ModeRecorder(CoHANPlanner(CoHANConfig(solver=solver)))
-    config = WorldConfig()
-    world = World(load_scenario(world_name), replace(config, time_limit=cycles * config.control_dt))
-    plan_ms, outcomes, episode = [], [], 0
-    while len(plan_ms) < cycles:
-        trace = simulate_episode(world, recorder, seed + episode)
-        plan_ms.extend(trace.plan_ms[: cycles - len(plan_ms)])
-        outcomes.append(trace.outcome)
-        episode += 1
+    plan_ms, outcomes = drive_cycles(recorder, world_name, cycles, seed)
     ms = np.asarray(plan_ms)
     modes = np.asarray(recorder.modes[: len(ms)])
     return {"world": world_name, "cycles": len(ms), "median_ms": float(np.median(ms)),

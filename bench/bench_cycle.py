@@ -25,19 +25,16 @@ import json
 import os
 import platform
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from crowdfm.eval.runner import simulate_episode
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, make_planner
+from timing import drive_cycles
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
-from crowdfm.sim.scenario import load_scenario
-from crowdfm.sim.world import World, WorldConfig
 
 PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-cost")
 STAGES = ("encode", "flow", "projection", "selection", "total")
@@ -73,15 +70,7 @@ def default_checkpoint() -> str:
 def run_planner(name: str, config: CrowdFMConfig, world_name: str, cycles: int, seed: int, warmup: int) -> dict:
     """Drive `cycles` planning cycles with planner `name`; the medians of its stages and the runner's number."""
     recorder = Recorder(make_planner(name, config=config))
-    world_config = WorldConfig()
-    world_config = replace(world_config, time_limit=cycles * world_config.control_dt)
-    world = World(load_scenario(world_name), world_config)
-    plan_ms, outcomes, episode = [], [], 0
-    while len(plan_ms) < cycles:
-        trace = simulate_episode(world, recorder, seed + episode)
-        plan_ms.extend(trace.plan_ms[: cycles - len(plan_ms)])
-        outcomes.append(trace.outcome)
-        episode += 1
+    plan_ms, outcomes = drive_cycles(recorder, world_name, cycles, seed)
     kept = recorder.timings[warmup:cycles]
     row = {f"{s}_ms": float(np.median([t[s] for t in kept])) for s in STAGES}
     row.update(plan_ms_median=float(np.median(plan_ms)), plan_ms_p90=float(np.percentile(plan_ms, 90)),
