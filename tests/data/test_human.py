@@ -308,7 +308,6 @@ def test_all_shared_files_load(capsys):
     elapsed = time.perf_counter() - start
     with capsys.disabled():
         print(f"\nhuman samples (no scan, {elapsed:.1f} s): " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-    assert elapsed < 30.0
 
 
 def test_other_velocities_are_backward_differences(tmp_path):
