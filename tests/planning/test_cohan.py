@@ -42,20 +42,15 @@ def _segment(rng, E, step=0.15):
 def _values(name, rng, E):
     """Random gathered values (E, K) and constants for the edge `name`."""
     dt = lambda: rng.uniform(0.05, 0.3, (E, 1))  # noqa: E731
-    if name == "velocity":
-        return np.concatenate([_segment(rng, E), dt()], 1), dict(v_max=0.7, v_back=0.4, w_max=1.2, eps=EPS)
-    if name == "nominal_velocity":
-        return np.concatenate([_segment(rng, E), dt()], 1), dict(nominal=0.8)
+    if name == "segment":
+        return np.concatenate([_segment(rng, E), dt()], 1), dict(v_max=0.7, v_back=0.4, w_max=rng.choice([1.2, 1.1], E),
+                                                                 nominal=rng.uniform(0, 1, E), eps=EPS)
     if name == "acceleration":
         a, b = _segment(rng, E), _segment(rng, E)
         b[:, :3] = a[:, 3:]
         return np.concatenate([a, b[:, 3:], dt(), dt()], 1), dict(acc_max=0.3, alpha_max=0.4, eps=EPS)
     if name == "acceleration_start":
         return np.concatenate([_segment(rng, E), dt()], 1), dict(v0=0.4, w0=-0.2, acc_max=0.3, alpha_max=0.4, eps=EPS)
-    if name == "time_optimal":
-        return dt(), {}
-    if name in ("shortest_path", "kinematics"):
-        return _segment(rng, E), {}
     if name == "via_point":
         return _segment(rng, E)[:, :3], dict(points=rng.uniform(-3, 3, (E, 2)))
     if name == "obstacle":
@@ -76,11 +71,9 @@ def _values(name, rng, E):
     raise KeyError(name)
 
 
-EDGES = {"velocity": te.edge_velocity, "nominal_velocity": te.edge_nominal_velocity, "acceleration": te.edge_acceleration,
-         "acceleration_start": te.edge_acceleration_start, "time_optimal": te.edge_time_optimal,
-         "shortest_path": te.edge_shortest_path, "kinematics": te.edge_kinematics, "via_point": te.edge_via_point,
-         "obstacle": te.edge_obstacle, "safety": te.edge_safety, "relative_velocity": te.edge_relative_velocity,
-         "visibility": te.edge_visibility}
+EDGES = {"segment": te.edge_segment, "acceleration": te.edge_acceleration, "acceleration_start": te.edge_acceleration_start,
+         "via_point": te.edge_via_point, "obstacle": te.edge_obstacle, "safety": te.edge_safety,
+         "relative_velocity": te.edge_relative_velocity, "visibility": te.edge_visibility}
 
 
 @pytest.mark.parametrize("name", sorted(EDGES))
@@ -106,6 +99,32 @@ def test_edge_jacobian_matches_finite_differences(name, seed):
         np.testing.assert_allclose(J[:, :, k][smooth], fd[smooth], rtol=1e-4, atol=1e-5)
         checked, total = checked + smooth.sum(), total + smooth.size
     assert checked >= total / 2
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=20, deadline=None)
+def test_segment_components_are_tebs_edges(seed):
+    """Each component of the fused segment edge against TEB's formula written out plainly, one segment at a time:
+    EdgeVelocity (speed |ds| / dT * sign of ds along th1, smoothed; turn rate), the nominal speed, EdgeTimeOptimal,
+    EdgeShortestPath, EdgeKinematicsDiffDrive."""
+    rng = np.random.default_rng(seed)
+    v, kw = _values("segment", rng, 8)
+    e, _ = te.edge_segment(v, **kw)
+    for j, (x1, y1, th1, x2, y2, th2, dT) in enumerate(v):
+        dx, dy = x2 - x1, y2 - y1
+        z = 100.0 * (dx * np.cos(th1) + dy * np.sin(th1))
+        speed = np.hypot(dx, dy) / dT * z / (1.0 + abs(z))
+        omega = float(te.wrap(np.array([th2 - th1]))[0]) / dT
+        w_max = kw["w_max"][j]
+
+        def interval(x, lo, hi):
+            return max(lo + EPS - x, 0.0) + max(x - (hi - EPS), 0.0)
+
+        expected = [interval(speed, -0.4, 0.7), interval(omega, -w_max, w_max), speed - kw["nominal"][j], dT,
+                    np.hypot(dx, dy), (np.cos(th1) + np.cos(th2)) * dy - (np.sin(th1) + np.sin(th2)) * dx,
+                    max(0.0, -(dx * np.cos(th1) + dy * np.sin(th1)))]
+        np.testing.assert_allclose(e[j], expected, rtol=1e-12, atol=1e-12)
+    assert e.shape[1] == len(te.SEGMENT_COMPONENTS)
 
 
 def test_penalties_match_teb():
@@ -135,8 +154,9 @@ def _dual_problem(rng):
 def test_problem_jacobian_matches_finite_differences_and_cost_is_teb_cost():
     prob = _dual_problem(np.random.default_rng(3))
     names = {t.name for t in prob.terms}
-    assert {"velocity", "nominal_velocity", "acceleration", "acceleration_start", "time_optimal", "shortest_path", "kinematics",
-            "via_point", "obstacle", "safety", "relative_velocity", "visibility"} <= names
+    assert {"segment", "acceleration", "acceleration_start", "via_point", "obstacle", "safety", "relative_velocity",
+            "visibility"} <= names
+    assert set(te.SEGMENT_COMPONENTS) <= set(prob.costs(prob.z[prob.free]))  # TEB's edges reported one by one
     x = prob.z[prob.free]
     J = prob.jacobian(x).toarray()
     assert J.shape == (prob.num_residuals, len(x)) and prob.sparsity.nnz < 0.1 * J.size  # sparse
@@ -159,9 +179,30 @@ def test_problem_jacobian_matches_finite_differences_and_cost_is_teb_cost():
     assert sum(prob.costs(x).values()) == pytest.approx(teb, rel=1e-12)
 
 
+def test_banded_normal_equations_match_the_dense_ones():
+    """J^T r, and solves of (J^T J + lambda I) from the banded storage, against the dense Jacobian's; the band
+    interleaving keeps the bandwidth a small multiple of the 12 entries (3 bands x (pose + dT)) per index."""
+    prob = _dual_problem(np.random.default_rng(5))
+    x = prob.z[prob.free] + np.random.default_rng(6).normal(0, 1e-3, prob.num_free)
+    r, blocks = prob.evaluate(x)
+    ab, g = prob.normal_equations(r, blocks)
+    J = prob.jacobian(x).toarray()
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-10, atol=1e-10)
+    H = J.T @ J
+    assert prob.bandwidth <= 3 * 12 < prob.num_free / 4
+    b = np.random.default_rng(7).normal(size=prob.num_free)
+    for lam in (1e-3, 1.0):
+        damped = ab.copy()
+        damped[-1] += lam
+        np.testing.assert_allclose(prob.solve(damped, b), np.linalg.solve(H + lam * np.eye(len(b)), b), rtol=1e-6, atol=1e-8)
+    with pytest.raises(ValueError, match="twice"):
+        te.Problem(np.zeros(6), np.ones(6, bool), [te.Term("dup", te.edge_safety, np.array([[0, 1, 2, 0, 4, 5]]), [1.0],
+                                                            dict(radius=0.6, min_dist=0.6, eps=EPS))])
+
+
 def _dt_slots(prob):
-    """Indices into z of the time steps: what the time-optimal edges read."""
-    return next(t.index.ravel() for t in prob.terms if t.name == "time_optimal")
+    """Indices into z of the time steps: what the segment edges read last."""
+    return next(t.index[:, -1] for t in prob.terms if t.name == "segment")
 
 
 def test_levenberg_marquardt_lowers_the_cost_and_matches_trf():

@@ -55,9 +55,11 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, fields
 from enum import Enum
+from functools import cached_property
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
@@ -381,7 +383,8 @@ class ModeMachine:
 @dataclass
 class Scene:
     """What one optimisation sees (ego frame, float64): LiDAR points (S, 2); the co-planned humans'
-    states (H, 4) with their band goals (H, 2); the humans that are dynamic obstacles (D, 4)."""
+    states (H, 4) with their band goals (H, 2); the humans that are dynamic obstacles (D, 4). `tree`: a KD-tree
+    of the points (built on first use, shared by the outer iterations' obstacle association)."""
 
     points: np.ndarray
     agents: np.ndarray
@@ -389,6 +392,10 @@ class Scene:
     dynamic: np.ndarray
     v0: float = 0.0
     omega0: float = 0.0
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(self.points)
 
 
 def _pose_index(offset: int, i: np.ndarray) -> np.ndarray:
@@ -442,23 +449,22 @@ class TEBOptimizer:
             v_max, v_back, w_max = ((cfg.max_vel_x, cfg.max_vel_x_backwards, cfg.max_vel_theta) if robot else
                                     (cfg.max_agent_vel_x, cfg.max_agent_vel_x_backwards, cfg.max_agent_vel_theta))
             acc, alpha = (cfg.acc_lim_x, cfg.acc_lim_theta) if robot else (cfg.agent_acc_lim_x, cfg.agent_acc_lim_theta)
-            w_vel = (cfg.weight_max_vel_x, cfg.weight_max_vel_theta) if robot else (cfg.weight_max_agent_vel_x, cfg.weight_max_agent_vel_theta)
             w_acc = (cfg.weight_acc_lim_x, cfg.weight_acc_lim_theta) if robot else (cfg.weight_agent_acc_lim_x, cfg.weight_agent_acc_lim_theta)
-            add("velocity", np.concatenate([two, D(seg)], 1), w_vel, v_max=v_max, v_back=v_back, w_max=w_max)
-            if not robot:
-                add("nominal_velocity", np.concatenate([two, D(seg)], 1), [cfg.weight_nominal_agent_vel_x],
-                    nominal=float(np.hypot(*scene.agents[b - 1, 2:])))
+            # velocity, nominal velocity (humans), time-optimal, shortest path (robot), kinematics (forward drive: robot)
+            w_seg = ((cfg.weight_max_vel_x, cfg.weight_max_vel_theta, 0.0, cfg.weight_optimaltime, cfg.weight_shortest_path,
+                      cfg.weight_kinematics_nh, cfg.weight_kinematics_forward_drive) if robot else
+                     (cfg.weight_max_agent_vel_x, cfg.weight_max_agent_vel_theta, cfg.weight_nominal_agent_vel_x,
+                      cfg.weight_agent_optimaltime, 0.0, cfg.weight_kinematics_nh, 0.0))
+            nominal = 0.0 if robot else float(np.hypot(*scene.agents[b - 1, 2:]))
+            add("segment", np.concatenate([two, D(seg)], 1), w_seg, v_max=v_max, v_back=v_back, w_max=w_max,
+                nominal=nominal)
             if n >= 3:
                 s3 = np.arange(n - 2)
                 add("acceleration", np.concatenate([P(s3), P(s3 + 1), P(s3 + 2), D(s3), D(s3 + 1)], 1), w_acc,
                     acc_max=acc, alpha_max=alpha)
-            start_v, start_w = (scene.v0, scene.omega0) if robot else (float(np.hypot(*scene.agents[b - 1, 2:])), 0.0)
+            start_v, start_w = (scene.v0, scene.omega0) if robot else (nominal, 0.0)
             add("acceleration_start", np.concatenate([P([0]), P([1]), D([0])], 1), w_acc, v0=start_v, w0=start_w,
                 acc_max=acc, alpha_max=alpha)
-            add("time_optimal", D(seg), [cfg.weight_optimaltime if robot else cfg.weight_agent_optimaltime])
-            if robot:
-                add("shortest_path", two, [cfg.weight_shortest_path])
-            add("kinematics", two, [cfg.weight_kinematics_nh, cfg.weight_kinematics_forward_drive if robot else 0.0])
             # via-points every viapoint_separation m along the initial straight path, each on its nearest inner pose
             inner = np.arange(1, n - 1)
             start, goal = band.poses[0, :2], band.poses[-1, :2]  # fixed: the initial straight path's ends
@@ -468,12 +474,11 @@ class TEBOptimizer:
                 via = start + np.outer(np.arange(1, k + 1) * cfg.viapoint_separation / length, goal - start)  # (V, 2)
                 near = inner[np.argmin(((band.poses[inner, None, :2] - via[None]) ** 2).sum(-1), axis=0)]
                 add("via_point", P(near), [cfg.weight_viapoint if robot else cfg.weight_agent_viapoint], points=via)
-            # static obstacles: the k nearest LiDAR points of each inner pose
+            # static obstacles: the k nearest LiDAR points of each inner pose (the scene's KD-tree, built once a cycle)
             radius = cfg.footprint_radius if robot else cfg.agent_radius
             k = min(cfg.obstacles_per_pose, len(scene.points))
             if k and len(inner):
-                d2 = ((band.poses[inner, None, :2] - scene.points[None]) ** 2).sum(-1)  # (I, S)
-                nearest = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < d2.shape[1] else np.tile(np.arange(k), (len(inner), 1))
+                nearest = np.reshape(scene.tree.query(band.poses[inner, :2], k=k)[1], (len(inner), k))  # (I, k)
                 add("obstacle", P(np.repeat(inner, k)), [cfg.weight_obstacle], points=scene.points[nearest.ravel()],
                     radius=radius)
             # dynamic obstacles (robot only): humans at constant velocity at each inner pose's time
@@ -502,11 +507,8 @@ class TEBOptimizer:
                 k2 = np.arange(1, min(len(bands[b].poses), len(bands[c].poses)))
                 add("safety", np.concatenate([_pose_index(hpo, k2), _pose_index(offsets[c][0], k2)], 1),
                     [cfg.weight_agent_agent_safety], radius=2 * cfg.agent_radius, min_dist=cfg.min_agent_agent_dist)
-        fns = {"velocity": (te.edge_velocity, dict(eps=eps)),
-               "nominal_velocity": (te.edge_nominal_velocity, {}), "acceleration": (te.edge_acceleration, dict(eps=eps)),
-               "acceleration_start": (te.edge_acceleration_start, dict(eps=eps)),
-               "time_optimal": (te.edge_time_optimal, {}), "shortest_path": (te.edge_shortest_path, {}),
-               "kinematics": (te.edge_kinematics, {}), "via_point": (te.edge_via_point, {}),
+        fns = {"segment": (te.edge_segment, dict(eps=eps)), "acceleration": (te.edge_acceleration, dict(eps=eps)),
+               "acceleration_start": (te.edge_acceleration_start, dict(eps=eps)), "via_point": (te.edge_via_point, {}),
                "obstacle": (te.edge_obstacle, dict(min_dist=cfg.min_obstacle_dist, eps=eps)),
                "safety": (te.edge_safety, dict(eps=eps)),
                "relative_velocity": (te.edge_relative_velocity, dict(threshold=cfg.rel_vel_cost_threshold, eps=eps)),
@@ -517,12 +519,23 @@ class TEBOptimizer:
             fn, const = fns[name]
             kwargs = {k: np.concatenate([c[2][k] for c in chunks]) for k in chunks[0][2]}
             terms.append(te.Term(name, fn, np.concatenate([c[0] for c in chunks]),
-                                 np.concatenate([c[1] for c in chunks]), {**const, **kwargs}))
+                                 np.concatenate([c[1] for c in chunks]), {**const, **kwargs},
+                                 te.SEGMENT_COMPONENTS if name == "segment" else None))
         return terms
+
+    @staticmethod
+    def _order(bands: list[Band]) -> np.ndarray:
+        """A sort key per entry of z: pose i of every band at i, time step i at i + 0.5, so that the bands
+        interleave along their index and the normal equations are banded (`teb_edges.Problem`)."""
+        keys = []
+        for band in bands:
+            n = len(band.poses)
+            keys += [np.repeat(np.arange(n, dtype=np.float64), 3), np.arange(n - 1) + 0.5]
+        return np.concatenate(keys)
 
     def problem(self, bands: list[Band], scene: Scene) -> te.Problem:
         z, free, _ = self._layout(bands)
-        return te.Problem(z, free, self.terms(bands, scene))
+        return te.Problem(z, free, self.terms(bands, scene), order=self._order(bands))
 
     def optimize(self, bands: list[Band], scene: Scene) -> tuple[list[Band], dict]:
         """TEB's optimizeTEB: outer iterations of (resize, rebuild, solve). Returns the bands and solver info."""
@@ -569,6 +582,7 @@ class CoHANPlanner:
 
     def reset(self) -> None:
         self._omega = 0.0  # last commanded turn rate (the observation carries only the linear velocity)
+        self._behind: np.ndarray | None = None  # the dual-band humans' goal, odometry frame (`_behind_goal`)
         self.modes.reset()
 
     def _limit(self, v: float, w: float, v0: float) -> tuple[float, float]:
@@ -582,6 +596,20 @@ class CoHANPlanner:
         w = min(max(w, -robot.omega_max, self._omega - robot.alpha_max * dt), robot.omega_max,
                 self._omega + robot.alpha_max * dt)
         return float(v), float(w)
+
+    def _behind_goal(self, mode: Mode) -> np.ndarray:
+        """The dual-band humans' goal (ego frame): behind_distance behind the robot where it was when dual band
+        began, fixed in the odometry frame (dead reckoning, `ModeMachine.pose`) while dual band lasts: CoHAN's
+        BEHIND_ROBOT prediction computes that pose once (`check_path_`) and keeps it until the prediction resets."""
+        pose = self.modes.pose
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        if mode is not Mode.DUAL:
+            self._behind = None
+            return np.array([-self.config.behind_distance, 0.0])
+        if self._behind is None:
+            self._behind = pose[:2] + self.config.behind_distance * np.array([-c, -s])
+        d = self._behind - pose[:2]
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
 
     def scene(self, obs: Observation, mode: Mode) -> Scene:
         """The points and humans one optimisation uses in `mode` (obs sanitized)."""
@@ -602,7 +630,7 @@ class CoHANPlanner:
         if len(dropped) and len(points):
             d = np.hypot(*(points[:, None, :] - dropped[None, :, :2]).transpose(2, 0, 1))  # (S, H)
             points = points[(d > cfg.agent_radius + 0.1).all(1)]
-        goals = np.tile([-cfg.behind_distance, 0.0], (len(agents), 1))
+        goals = np.tile(self._behind_goal(mode), (len(agents), 1))
         return Scene(points, agents, goals, dynamic, float(obs.velocity[0]), self._omega)
 
     def plan(self, obs: Observation) -> Plan:
