@@ -15,9 +15,12 @@ The optimisation (`teb_edges.py` for the edges):
   robot-human safety (0.6 m, quadratic, only while the nearest co-planned human is within 2 m), human-human
   safety (0.4 m), relative velocity (above 1.5) and visibility (above 2.5);
 - solved as sparse nonlinear least squares, residual sqrt(w) e per edge component (so sum r^2 is TEB's cost),
-  by `scipy.optimize.least_squares(method="trf")` with analytic sparse Jacobians, the time steps bounded
-  below: 4 outer iterations, each resizing the bands (TEB's autoResize, dt_ref 0.125 s, hysteresis 0.0125 s)
-  and rebuilding the edges (obstacle association, dynamic-obstacle times), then 8 solver evaluations.
+  with analytic Jacobians, the time steps bounded below: 4 outer iterations, each resizing the bands (TEB's
+  autoResize, dt_ref 0.125 s, hysteresis 0.0125 s) and rebuilding the edges (obstacle association through a
+  KD-tree of the scan built once a cycle, dynamic-obstacle times), then 8 iterations of g2o's
+  Levenberg-Marquardt (`teb_edges.levenberg_marquardt`: the normal equations are banded once the bands'
+  variables interleave by index, and solved by a banded Cholesky) or 8 evaluations of
+  `scipy.optimize.least_squares(method="trf")` (config `solver`).
 - re-initialised every cycle (their `disable_warm_start: True`): our observation has no global path beyond
   the subgoal, so the initial band is the straight line from the robot to the subgoal (poses every
   dt_ref * max_vel_x, heading along the line, time steps at the speed limit, as TEB's initTrajectoryToGoal),
@@ -147,9 +150,9 @@ class CoHANConfig:
     obstacles_per_pose: int = 3
     """nearest LiDAR points per pose that get an obstacle edge (ours: TEB associates costmap obstacles)"""
     solver: str = "lm"
-    """"lm": g2o's Levenberg-Marquardt (what TEB runs; sparse normal equations, `teb_edges.levenberg_marquardt`),
-    "trf": scipy.optimize.least_squares(method="trf") on the same residuals and sparse Jacobians (~5x slower
-    here: its LSMR subproblem solves dominate)"""
+    """"lm": g2o's Levenberg-Marquardt (what TEB runs; banded normal equations, `teb_edges.levenberg_marquardt`),
+    "trf": scipy.optimize.least_squares(method="trf") on the same residuals and sparse Jacobians (slower: its
+    LSMR subproblem solves dominate)"""
     min_dt: float = 0.01
     """s, lower bound of every time step in the solver (ours: g2o leaves dT free and its edges keep it positive)"""
     # weights (PARAMS unless said)

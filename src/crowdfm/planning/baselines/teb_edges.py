@@ -9,14 +9,16 @@ problem weighs residual component r by sqrt(w_r), so that the sum of squared res
 sum_edges e^T Omega e with Omega = diag(w) (g2o's chi2).
 
 The edges and penalties are those of TEB / CoHAN's `hateb_local_planner` (`g2o_types/*.h`, `penalties.h`),
-written anew in numpy. Where TEB takes an absolute value whose square is smooth (the non-holonomic edge) the
+written anew in numpy. The edges on one segment of a band (velocity, nominal velocity, time-optimal, shortest
+path, kinematics) are the components of one edge, `edge_segment`, which evaluates the segment's geometry once;
+numpy's cost here is the number of calls, not their size, so each edge is written with few of them. Where TEB takes an absolute value whose square is smooth (the non-holonomic edge) the
 signed value is used: the cost is the same and its derivative exists at zero.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import scipy.linalg
@@ -431,7 +433,7 @@ class Problem:
 
     @property
     def sparsity(self) -> scipy.sparse.csr_matrix:
-        keep, perm, indices, indptr, shape = self._csr_structure()
+        _, perm, indices, indptr, shape = self._csr_structure()
         return scipy.sparse.csr_matrix((np.ones(len(perm)), indices, indptr), shape)
 
     def jacobian(self, x: np.ndarray) -> scipy.sparse.csr_matrix:
