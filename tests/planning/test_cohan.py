@@ -303,9 +303,11 @@ def test_head_on_human_bands_pass_on_opposite_sides():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="CoHAN's joint plan expects the human to make room (their band moves "
-                   "~0.4 m, the robot's ~0.2 m) and its robot-human safety edges only start at 2 m: against a "
-                   "constant-velocity human that never yields the closed loop comes to 0.38-0.44 m (a collision)")
+@pytest.mark.xfail(strict=True, reason="CoHAN's joint plan expects the human to make room (within 2 m their band "
+                   "moves ~0.6 m, the robot's ~0.1 m), its robot-human safety edges only start at 2 m and 8 x 4 LM "
+                   "iterations from a straight band leave the safety edges far from converged (100 x 8 iterations "
+                   "double the robot's share): against a constant-velocity human that never yields the closed loop "
+                   "comes to 0.57 m (0.38-0.48 m before the behind-the-robot goal was fixed in the odometry frame)")
 def test_closed_loop_head_on_constant_velocity_human_kept_at_0_6_m():
     to_goal, to_ped, lateral = drive([[6.0, 0.05, -0.8, 0.0]], steps=50)
     assert to_ped >= 0.6, to_ped
