@@ -29,3 +29,7 @@ def check_finite(name: str, value) -> None:
     if not np.all(np.isfinite(arr)):
         bad = arr[~np.isfinite(arr)].ravel()[:3].tolist()
         raise CrowdFMError(f"{name} must be finite, got {bad} in {arr.ravel()[:8].tolist()}")
+
+
+class ScenarioWarning(UserWarning):
+    """A scenario file holds something crowdfm reads past (an unknown element): the message names it and its line."""

@@ -84,7 +84,8 @@ def test_missing_radius_takes_default_and_direction_is_ignored(tmp_path):
     "body, match",
     [
         ('<obstacle x1="0" y1="0" x2="1" y2="1">', r"world\.xml:\d+: malformed XML"),
-        (BOX + '\n<wall x1="0"/>', r"world\.xml:4: unknown element <wall>"),
+        ('<agent x="1" y="1" n="1" dx="0" dy="0" type="0"><obstacle x1="0" y1="0" x2="1" y2="1"/></agent>',
+         r"world\.xml:3: <obstacle> is not allowed inside <agent>"),
         ('<obstacle x1="0" y1="0" x2="1"/>', r"<obstacle> is missing attribute 'y2'"),
         ('<waypoint id="a" x="one" y="0" r="1"/>', r"<waypoint id='a'> attribute x='one' is not a number"),
         ('<waypoint id="a" x="nan" y="0" r="1"/>', r"attribute x='nan' must be finite"),
@@ -93,7 +94,7 @@ def test_missing_radius_takes_default_and_direction_is_ignored(tmp_path):
         ('<agent x="1" y="1" n="2" dx="0" dy="0" type="0"><addwaypoint id="nowhere"/></agent>',
          r":3: <addwaypoint id='nowhere'> names no known id"),
         ('<waypoint id="a" x="1" y="1" r="1"/><queue id="a" x="1" y="1" direction="0"/>', "duplicate"),
-        ('<addwaypoint id="a"/>', r"unknown element <addwaypoint> inside <scenario>"),
+        ('<addwaypoint id="a"/>', r"<addwaypoint> is not allowed inside <scenario>"),
     ],
 )
 def test_bad_files(tmp_path, body, match):
@@ -112,9 +113,10 @@ def test_unknown_world_lists_known(tmp_path):
 
 def test_start_goal_validation(tmp_path):
     path = write(tmp_path, BOX + '<obstacle x1="10" y1="5" x2="10" y2="25"/>')
-    with pytest.raises(ScenarioError, match=r"has no robot_start waypoint: give one with --start"):
-        load_scenario(path)
+    s = load_scenario(path)  # no robot start or goal anywhere: both picked (tests/sim/test_pedsim_elements.py)
+    assert (s.start_from, s.goal_from) == ("auto", "auto")
     s = load_scenario(path, start=(2, 2), goal=(28, 28))
+    assert (s.start_from, s.goal_from) == ("given", "given")
     np.testing.assert_array_equal(s.goal, [28, 28])
     with pytest.raises(ScenarioError, match=r"start \(10.1, 12\) is 0.10 m from wall 4"):
         load_scenario(path, start=(10.1, 12), goal=(28, 28))

@@ -110,10 +110,17 @@ def plan_ms_p99(trace: Trace) -> float | None:
     return float(np.percentile(trace.plan_ms, 99)) if len(trace.plan_ms) else None
 
 
-def _velocity(xy: np.ndarray, t: np.ndarray, frame: int, window: float) -> np.ndarray:
-    """(2,) mean velocity over the last `window` seconds before `frame` (fewer frames near the start)."""
+def _velocity(xy: np.ndarray, t: np.ndarray, frame: int, window: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """(2,) mean velocity over the last `window` seconds before `frame` (fewer frames near the start, or since the
+    pedestrian appeared: `valid` (T,) bool; zero when it appears at `frame`)."""
     first = int(np.searchsorted(t, t[frame] - window - 1e-9))
     first = min(first, frame - 1)
+    if valid is not None:
+        absent = np.flatnonzero(~valid[first:frame + 1])  # frames of the window without the pedestrian
+        if len(absent):
+            first += int(absent[-1]) + 1
+            if first >= frame:
+                return np.zeros(2)
     return (xy[frame] - xy[first]) / (t[frame] - t[first])
 
 
@@ -151,7 +158,7 @@ def contact(trace: Trace, window: float = CONTACT_WINDOW) -> dict | None:
     if hit_ped[c]:
         p = int(np.argmin(d_ped[c]))
         rel = trace.peds[c, p] - pos[c]
-        v_p = _velocity(trace.peds[:, p], trace.t, c, window)
+        v_p = _velocity(trace.peds[:, p], trace.t, c, window, trace.ped_valid[:, p])
         out.update(pedestrian=p, distance=float(d_ped[c, p]))
     else:
         w = int(np.argmin(d_wall[c]))
@@ -178,6 +185,13 @@ def contact(trace: Trace, window: float = CONTACT_WINDOW) -> dict | None:
     return out
 
 
+def pedestrian_counts(trace: Trace) -> dict:
+    """{"start": pedestrians at frame 0, "max": most at once, "total": distinct pedestrians of the episode}: they
+    differ in worlds with sources and sinks."""
+    per_frame = trace.ped_valid.sum(axis=1)  # (T,)
+    return {"start": int(per_frame[0]), "max": int(per_frame.max()), "total": int(trace.ped_valid.any(axis=0).sum())}
+
+
 def episode_metrics(trace: Trace) -> dict:
     """The per-episode entries of results.json (all but "episode" and "seed")."""
     return {
@@ -193,6 +207,7 @@ def episode_metrics(trace: Trace) -> dict:
         "plan_ms_median": plan_ms_median(trace),
         "plan_ms_p99": plan_ms_p99(trace),
         "contact": contact(trace),
+        "pedestrians": pedestrian_counts(trace),
     }
 
 

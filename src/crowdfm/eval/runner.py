@@ -44,6 +44,7 @@ from crowdfm.io import ensure_output_dir, remove_stale_temporaries, write_json_a
 from crowdfm.parallel import Executor, make_executor
 from crowdfm.planning.base import Plan, Planner, make_planner, planner_factory
 from crowdfm.planning.controller import Controller
+from crowdfm.sim.scenario import SINK
 from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
@@ -69,17 +70,19 @@ class RunSpec:
     scenario_dir: str | None
     """folder searched for named worlds (None: the default search path)"""
     agents: int | None
-    """number of pedestrians (None: the scenario's own)"""
-    start: tuple[float, float] | None
-    """robot start override, world frame"""
-    goal: tuple[float, float] | None
-    """robot goal override, world frame"""
+    """number of pedestrians at the start (None: the scenario's own); sources add more during an episode"""
+    start: tuple[float, float] | Literal["auto"] | None
+    """robot start override, world frame, or "auto" (picked from `seed`; None: the world's, else auto)"""
+    goal: tuple[float, float] | Literal["auto"] | None
+    """robot goal override, world frame, or "auto" (as `start`)"""
     time_limit: float | None
     """episode time limit, s (None: WorldConfig's default)"""
     seed: int
     """seed of episode 0; episode i uses seed + i"""
     crowd: str = "pedsim"
     """crowd model, one of CROWD_MODELS (CrowdConfig.robot_interaction)"""
+    spawn_period: float | None = None
+    """seconds between two spawns of the world's sources (None: the scenario's, 5 s unless its file says)"""
 
     def __post_init__(self):
         if self.crowd not in CROWD_MODELS:
@@ -104,7 +107,7 @@ class RunSpec:
         from crowdfm.sim.world import World
 
         scenario = load_scenario(self.scenario, scenario_dir=self.scenario_dir, agents=self.agents,
-                                 start=self.start, goal=self.goal)
+                                 start=self.start, goal=self.goal, seed=self.seed, spawn_period=self.spawn_period)
         return World(scenario, self.world_config())
 
     def build_planner(self) -> Planner:
@@ -416,7 +419,22 @@ def _summary_line(results: dict) -> str:
           f"{fmt(s['success_rate'], '.2f'):>9}{ci:>15}{fmt(s['collision_rate'], '.2f'):>10}" \
           f"{fmt(s['timeout_rate'], '.2f'):>8}{fmt(s['path_length'], '.1f'):>8}{fmt(s['time'], '.1f'):>8}" \
           f"{fmt(s['mean_speed'], '.2f'):>7}"
-    return f"{head}\n{row}"
+    lines = [head, row]
+    if "spawn_period" in results or "sinks" in results:  # the number of pedestrians varied
+        counts = [e["pedestrians"] for e in results["episodes"] if "pedestrians" in e]
+        if counts:
+            lines.append(f"pedestrians vary (sources every {results.get('spawn_period', '-')} s, sinks "
+                         f"{', '.join(results.get('sinks', [])) or 'none'}): {min(c['start'] for c in counts)} at the "
+                         f"start, up to {max(c['max'] for c in counts)} at once, {max(c['total'] for c in counts)} "
+                         "in one episode")
+    if results.get("start_from") == "auto" or results.get("goal_from") == "auto":
+        lines.append(f"start {_xy(results['start'])} ({results['start_from']}), goal {_xy(results['goal'])} "
+                     f"({results['goal_from']})")
+    return "\n".join(lines)
+
+
+def _xy(point) -> str:
+    return f"({point[0]:.2f}, {point[1]:.2f})"
 
 
 # the execution loop ------------------------------------------------------------------------------------
@@ -448,9 +466,15 @@ def prepare_run(spec: RunSpec, out: str, episodes: int, render: bool = False) ->
     for folder in (out_dir, out_dir / "traces", out_dir / "episodes", out_dir / "renders"):
         remove_stale_temporaries(folder)  # left by writers that were killed mid-write
     spawn = world.crowd.spawn_report  # episode 0's crowd: how many of the requested pedestrians were placed
-    header = {"planner": spec.planner, "scenario": world.scenario.name, "agents": spawn.spawned,
+    sc = world.scenario
+    header = {"planner": spec.planner, "scenario": sc.name, "agents": spawn.spawned,
               "agents_requested": spawn.requested, "spawn_warnings": list(spawn.warnings), "seed": spec.seed,
-              "crowd": spec.crowd}
+              "crowd": spec.crowd, "start": sc.start.tolist(), "goal": sc.goal.tolist(), "start_from": sc.start_from,
+              "goal_from": sc.goal_from, "scenario_warnings": list(sc.warnings)}
+    if sc.varying:  # sources and sinks: "agents" counts those at the start, each episode row its "pedestrians"
+        header["sources"] = [{"cluster": i, "n": c.n} for i, c in enumerate(sc.agents) if c.spawning]
+        header["spawn_period"] = sc.spawn_period
+        header["sinks"] = sorted(w.id for w in sc.waypoints.values() if w.behaviour == SINK)
     todo = [i for i in range(episodes)
             if not _check_episode(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
     return RunFolder(spec, out_dir, header, episodes, todo, render)
@@ -486,10 +510,11 @@ def run(
     episodes: int = 10,
     seed: int = 0,
     agents: int | None = None,
-    start: tuple[float, float] | None = None,
-    goal: tuple[float, float] | None = None,
+    start: tuple[float, float] | Literal["auto"] | None = None,
+    goal: tuple[float, float] | Literal["auto"] | None = None,
     scenario_dir: str | None = None,
     time_limit: float | None = None,
+    spawn_period: float | None = None,
     planner_config: tuple[str, ...] = (),
     crowd: Literal["pedsim", "body"] = "pedsim",
     workers: int = 1,
@@ -505,11 +530,19 @@ def run(
         out: output folder; an existing run there is resumed (finished episodes are skipped).
         episodes: number of episodes; episode i is seeded seed + i.
         seed: seed of the first episode.
-        agents: number of pedestrians (default: the scenario's own).
-        start: robot start X Y in the world frame (default: the scenario's).
-        goal: robot goal X Y in the world frame (default: the scenario's).
+        agents: number of pedestrians at the start (default: the scenario's own): the n of every <agent> and
+            <source> cluster rescaled to sum to it. In a world with sources and sinks the count then changes: each
+            source adds its (rescaled) n every spawn period and sinks remove those who reach them; results.json's
+            "agents" counts those placed at the start and each episode's "pedestrians" the start, most at once
+            and total.
+        start: robot start X Y in the world frame, or auto: picked far apart from the goal along the global path,
+            from --seed (the same for every episode; recorded in results.json). Default: the world's
+            (robot_start waypoint, paper default or robot agent), else auto.
+        goal: robot goal X Y in the world frame, or auto (as --start). Default: the world's, else auto.
         scenario_dir: folder searched for named worlds (default: the package's and the shared scenarios).
         time_limit: episode time limit in seconds (default: the world's, 150 s).
+        spawn_period: seconds between two spawns of every <source> (default: the scenario's: its root's
+            spawn_period attribute, else pedsim_ros's 5 s).
         planner_config: planner overrides KEY=VALUE: a constructor keyword (config=fast) or a field of the
             planner's config, dotted for nested ones (steer.turn_time=0.3); values are Python literals or strings.
         crowd: how pedestrians react to the robot: pedsim (PEDSIM's social force, the paper's track) or body
@@ -528,7 +561,7 @@ def run(
     check_ray_option(ray)
     spec = RunSpec(planner=planner, planner_config=parse_overrides(planner_config), scenario=scenario,
                    scenario_dir=scenario_dir, agents=agents, start=start, goal=goal, time_limit=time_limit, seed=seed,
-                   crowd=crowd)
+                   crowd=crowd, spawn_period=spawn_period)
     folder = prepare_run(spec, out, episodes, render)
     with tqdm(total=episodes, initial=episodes - len(folder.todo), desc=f"{planner} {folder.header['scenario']}",
               unit="ep") as bar:

@@ -44,9 +44,10 @@ class Trace:
     robot: np.ndarray
     """(T, 3) robot pose (x, y, theta), world frame"""
     peds: np.ndarray
-    """(T, P, 2) pedestrian centres, world frame"""
+    """(T, P, 2) pedestrian centres, world frame (P: every pedestrian of the episode, by id)"""
     ped_valid: np.ndarray
-    """(T, P) bool, True where the pedestrian exists in that frame"""
+    """(T, P) bool, True where the pedestrian exists in that frame (False before a source adds it and after a
+    sink removes it)"""
     walls: np.ndarray
     """(W, 4) wall segments [x1, y1, x2, y2]"""
     goal: np.ndarray
@@ -123,14 +124,28 @@ class Trace:
 
     @classmethod
     def from_frames(cls, frames: list[dict], **rest) -> "Trace":
-        """Stack World.frames records ``{t, robot (3,), peds (P,2), ped_valid (P,)}``; `rest` are the other fields."""
+        """Stack World.frames records ``{t, robot (3,), peds (P_t, 2), ped_valid (P_t,), ped_ids (P_t,)}``; `rest`
+        are the other fields. Pedestrian column k of the trace is the pedestrian with id k (`Crowd.ids`), so the
+        number of rows may change from frame to frame (sources and sinks); a pedestrian absent from a frame is
+        zero there with ped_valid False. Records without ped_ids are stacked as they are."""
         if not frames:
             raise DataError("a trace needs at least one frame, got none")
+        if all("ped_ids" not in f for f in frames):
+            peds = np.stack([f["peds"] for f in frames]).reshape(len(frames), -1, 2)
+            valid = np.stack([f["ped_valid"] for f in frames]).reshape(len(frames), -1)
+        else:
+            ids = [np.asarray(f["ped_ids"], dtype=np.int64).reshape(-1) for f in frames]
+            count = max(int(i.max(initial=-1)) + 1 for i in ids)
+            peds = np.zeros((len(frames), count, 2))  # (T, P, 2)
+            valid = np.zeros((len(frames), count), dtype=bool)  # (T, P)
+            for k, (f, i) in enumerate(zip(frames, ids)):
+                peds[k, i] = np.asarray(f["peds"]).reshape(-1, 2)
+                valid[k, i] = np.asarray(f["ped_valid"]).reshape(-1)
         return cls(
             t=np.array([f["t"] for f in frames]),
             robot=np.stack([f["robot"] for f in frames]),
-            peds=np.stack([f["peds"] for f in frames]).reshape(len(frames), -1, 2),
-            ped_valid=np.stack([f["ped_valid"] for f in frames]).reshape(len(frames), -1),
+            peds=peds,
+            ped_valid=valid,
             **rest,
         )
 

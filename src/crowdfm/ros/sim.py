@@ -78,7 +78,7 @@ class RosSim:
             raise ConfigError(f"parameter ~people_type must be one of {', '.join(PEOPLE_TYPES)}, got {self.people_type!r}")
         scenario_dir = p("scenario_dir", "", str) or None
         scenario = load_scenario(p("scenario", "corridor", str), scenario_dir=scenario_dir,
-                                 agents=None if agents < 0 else agents)
+                                 agents=None if agents < 0 else agents, seed=self.seed)
         self.world = World(scenario, WorldConfig() if time_limit <= 0 else WorldConfig(time_limit=time_limit))
         self._lidar_rng = np.random.default_rng(self.seed)
 
@@ -205,7 +205,7 @@ class RosSim:
         items = []
         for i in np.flatnonzero(crowd.valid):
             (x, y), (vx, vy) = crowd.positions[i], crowd.velocities[i]
-            items.append((int(i), float(x), float(y), float(vx), float(vy)))
+            items.append((int(crowd.ids[i]), float(x), float(y), float(vx), float(vy)))  # ids outlive rows
         if self.people_type == "pedsim":
             cls = _slot_class(msg, "agent_states")
             for i, x, y, vx, vy in items:

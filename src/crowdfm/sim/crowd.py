@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from crowdfm.errors import ConfigError, CrowdFMError, ScenarioError
 from crowdfm.robot import RobotSpec
 from crowdfm.sim.global_path import OccupancyGrid
-from crowdfm.sim.scenario import GRID_RESOLUTION, MAP_MARGIN, Scenario, check_size, nearest_walls
+from crowdfm.sim.scenario import GRID_RESOLUTION, MAP_MARGIN, MAX_AGENTS, SINK, Scenario, check_size, nearest_walls
 
 ELDER_TYPE = 3
 ROBOT_INTERACTIONS = ("pedsim", "body")
@@ -148,6 +148,27 @@ class CrowdConfig:
     body_range: float = 1.0
     """"body": no robot-disc force on pedestrians whose centre is farther than this from the disc, m (there
     the calibrated force is 1.5e-3 m/s^2, a sixtieth of the random force)"""
+    shop_probability: float = 0.02
+    """chance per second and unit of attraction strength that an agent at the closest attraction's centre
+    starts shopping there (pedsim_ros's baseProbability); it falls linearly to 0 at shop_range"""
+    shop_range: float = 7.0
+    """agents farther than this from the closest attraction's centre are not attracted, m"""
+    shop_leave_probability: float = 0.03
+    """chance per second that a shopping agent stops shopping"""
+    shop_dwell: float = 15.0
+    """s a shopping agent stays within shop_reach_distance of its point before it picks another (pedsim_ros's
+    waitTime; its test `timeReached - sceneTime >= waitTime` never holds, so there an agent keeps its first point:
+    set 1e9 for that)"""
+    shop_point_radius: float = 0.5
+    """a shopping agent closer than this to its point stops there (the radius of pedsim_ros's helper waypoint), m"""
+    shop_reach_distance: float = 1.0
+    """the dwell time runs while a shopping agent is this close to its point, m"""
+    shop_offset_std: float = 4.0
+    """standard deviation of the distance from one shopping point to the next, m (offsets shorter than
+    sqrt(2) m keep the point)"""
+    spawn_robot_clearance: float = 1.0
+    """pedestrians added by a source during an episode keep at least this centre distance from the robot, m (not
+    in pedsim_ros, which places them anywhere in the box, on the robot too)"""
 
     def __post_init__(self):
         if not (isinstance(self.robot_interaction, str) and self.robot_interaction in ROBOT_INTERACTIONS):
@@ -156,7 +177,9 @@ class CrowdConfig:
         non_negative = {"speed_std", "random_weight", "social_weight", "obstacle_weight", "along_wall_weight",
                         "group_gaze_weight", "group_coherence_weight", "group_repulsion_weight",
                         "group_size_lambda", "along_wall_speed", "along_wall_distance", "along_wall_angle",
-                        "group_overlap_distance", "speed_min", "contact_weight", "body_weight"}
+                        "group_overlap_distance", "speed_min", "contact_weight", "body_weight",
+                        "shop_probability", "shop_leave_probability", "shop_dwell", "shop_offset_std",
+                        "spawn_robot_clearance"}
         for f in fields(self):
             if f.name == "robot_interaction":
                 continue
@@ -433,15 +456,49 @@ class SpawnReport:
 def _cluster_name(scenario: Scenario, index: int) -> str:
     c = scenario.agents[index]
     line = f":{c.line}" if c.line else ""
-    return f"{scenario.source}{line}: <agent> cluster {index} at ({c.x:g}, {c.y:g})"
+    return f"{scenario.source}{line}: <{'source' if c.spawning else 'agent'}> cluster {index} at ({c.x:g}, {c.y:g})"
 
 
 # -------------------------------------------------------------------------------------------------- crowd
+class _KeepApart:
+    """Where a source's new pedestrian may not stand: within `spacing` of a live agent or of one placed before
+    it, or within a disc (centre (2,), radius) around the robot. Brute force over the live agents: during an
+    episode a handful are placed at a time, and live agents may stand closer than `spacing` (which
+    `_SpacingGrid`'s fixed slots cannot hold)."""
+
+    def __init__(self, points: np.ndarray, spacing: float, disc: tuple[np.ndarray, float] | None = None):
+        self.points, self.spacing, self.disc = np.asarray(points, dtype=np.float64).reshape(-1, 2), spacing, disc
+
+    def clear(self, points: np.ndarray) -> np.ndarray:
+        """(K,) bool: each of `points` (K, 2) is `spacing` from every point held and outside the disc."""
+        d = points[:, None] - self.points[None]  # (K, N, 2)
+        ok = ~np.any(np.sqrt(np.sum(d * d, axis=-1)) < self.spacing, axis=1)
+        if self.disc is not None:
+            ok &= np.linalg.norm(points - self.disc[0], axis=1) >= self.disc[1]
+        return ok
+
+    def add(self, point: np.ndarray) -> None:
+        self.points = np.concatenate([self.points, point[None]])
+
+
+_PER_AGENT = ("cluster", "types", "desired_speeds", "radii", "positions", "velocities", "valid", "groups", "leg",
+              "completed", "status", "ids", "shop", "shop_target", "shop_since", "shop_lose")
+"""the Crowd's arrays with one row per agent (appended to by sources, compacted after sinks)"""
+SPAWN_EPS = 1e-9
+"""tolerance on the accumulated time when a source's spawn is due, s"""
+COMPACT_MIN = 256
+"""rows of removed agents kept before the arrays are compacted (then whenever they outnumber the live ones)"""
+
+
 class Crowd:
-    """The pedestrians of a scenario. Arrays (P = pedestrians asked for): `positions (P, 2)`,
-    `velocities (P, 2)`, `radii (P,)`, `desired_speeds (P,)`, `valid (P,)` (False for an agent that found no
-    free spawn place: it stays out of the simulation), `types (P,)`, `groups (P,)` group id, `completed (P,)`
-    route entries reached, `time` in s. `spawn_report` (SpawnReport) counts the agents asked for and placed."""
+    """The pedestrians of a scenario. Arrays, one row per agent (P: the pedestrians asked for at the start; a
+    source appends rows, and after a sink removed many the removed rows are dropped): `positions (P, 2)`,
+    `velocities (P, 2)`, `radii (P,)`, `desired_speeds (P,)`, `valid (P,)` (False for an agent that found no free
+    spawn place, or that a sink removed: it is out of the simulation), `ids (P,)` (a number per pedestrian, never
+    reused: frames and traces follow a pedestrian by it), `types (P,)`, `groups (P,)` group id, `completed (P,)`
+    route entries reached, `shop (P,)` the attraction an agent shops at (-1: none), `time` in s.
+    `spawn_report` (SpawnReport) counts the agents asked for and placed at the start; `entered` and `removed`
+    count those a source added and a sink removed since."""
 
     def __init__(
         self, scenario: Scenario, rng: np.random.Generator | int | None = None, config: CrowdConfig = CrowdConfig()
@@ -461,13 +518,27 @@ class Crowd:
         self.radii = np.full(count, config.body_radius)  # (P,)
         self.positions, self.valid = self._spawn()  # (P, 2), (P,)
         self.velocities = np.zeros((count, 2))  # (P, 2)
-        self.groups = self._make_groups()  # (P,)
+        self.groups, self._next_group = self._make_groups()  # (P,)
         self.leg = np.zeros(count, dtype=np.int64)  # (P,) index into the agent's route
         self.completed = np.zeros(count, dtype=np.int64)  # (P,) route entries reached so far
         self.status = np.full(count, _IDLE)
+        self.ids = np.arange(count, dtype=np.int64)  # (P,)
+        self._next_id = count
+        self.shop = np.full(count, -1, dtype=np.int64)  # (P,) attraction index, -1: not shopping
+        self.shop_target = np.zeros((count, 2))  # (P, 2) the point a shopping agent walks to
+        self.shop_since = np.full(count, np.nan)  # (P,) when it came within shop_reach_distance of it (NaN: not yet)
+        self.shop_lose = np.zeros(count, dtype=bool)  # (P,) a group member stopped shopping: stop at the next step
         self.queue_lines: list[list[int]] = [[] for _ in self.queue_pos]
         self.service_end = np.full(len(self.queue_pos), np.inf)  # (Q,)
         self._enter_leg(np.arange(count))
+        self._sources = [ci for ci, c in enumerate(scenario.agents) if c.spawning and c.n > 0]
+        self._next_spawn = scenario.spawn_period
+        self.entered = 0
+        """pedestrians a source added during the episode"""
+        self.removed = 0
+        """pedestrians a sink removed"""
+        self.spawn_missed = np.zeros(len(scenario.agents), dtype=np.int64)
+        """(C,) per cluster, pedestrians a source could not add (no free place, or the MAX_AGENTS limit)"""
 
     # ---------------------------------------------------------------------------------------- set-up
     def _build_routes(self) -> None:
@@ -476,9 +547,15 @@ class Crowd:
         q_ids = {q: k for k, q in enumerate(sc.queues)}
         self.waypoint_pos = np.array([[w.x, w.y] for w in sc.waypoints.values()]).reshape(-1, 2)  # (N_wp, 2)
         self.waypoint_r = np.array([w.r for w in sc.waypoints.values()])  # (N_wp,)
+        self.waypoint_sink = np.array([w.behaviour == SINK for w in sc.waypoints.values()], dtype=bool)  # (N_wp,)
         self.queue_pos = np.array([[q.x, q.y] for q in sc.queues.values()]).reshape(-1, 2)  # (Q, 2)
         ang = np.deg2rad([q.direction for q in sc.queues.values()])
         self.queue_back = -np.stack([np.cos(ang), np.sin(ang)], axis=-1).reshape(-1, 2)  # (Q, 2) line grows here
+        attractions = list(sc.attractions.values())
+        self.attraction_pos = np.array([[a.x, a.y] for a in attractions]).reshape(-1, 2)  # (A, 2) centres
+        self.attraction_half = np.array([[a.width / 2, a.height / 2] for a in attractions]).reshape(-1, 2)  # (A, 2)
+        self.attraction_strength = np.array([a.strength for a in attractions], dtype=np.float64)  # (A,)
+        self._attraction_tree = cKDTree(self.attraction_pos) if attractions else None
         self.cluster = np.repeat(np.arange(len(sc.agents)), [c.n for c in sc.agents])  # (P,)
         longest = max([len(c.route) for c in sc.agents], default=0)
         self.route_kind = np.full((len(sc.agents), max(longest, 1)), -1)  # (C, R) 0 waypoint, 1 queue
@@ -490,9 +567,10 @@ class Crowd:
                 self.route_target[ci, k] = wp_ids[ref] if kind == "waypoint" else q_ids[ref]
 
     def _spawn(self) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (P, 2) and valid (P,): see the module docstring ("Spawning"). Sets `spawn_report`."""
+        """Positions (P, 2) and valid (P,): see the module docstring ("Spawning"). Sets `spawn_report` and
+        `area` (the WalkableArea)."""
         cfg, sc = self.config, self.scenario
-        area = WalkableArea.of(sc, self.walls)
+        self.area = area = WalkableArea.of(sc, self.walls)
         self._check_room(area)
         taken = _SpacingGrid(area, cfg.spawn_spacing)
         positions = np.zeros((len(self.cluster), 2))  # (P, 2)
@@ -501,32 +579,40 @@ class Crowd:
         for p, ci in enumerate(self.cluster):
             if full[ci]:  # its box has no room left: the cluster's later agents are not tried
                 continue
-            c = sc.agents[ci]
-            centre, half = np.array([c.x, c.y]), np.array([c.dx, c.dy]) / 2
-            attempt, batch = 0, 4
-            while attempt < SPAWN_ATTEMPTS:
-                # draw a batch of tries at once; keep the generator where one-by-one drawing would leave it
-                m = min(batch, SPAWN_ATTEMPTS - attempt)
-                state = self.rng.bit_generator.state
-                grow = cfg.spawn_spacing * (np.arange(attempt, attempt + m) // SPAWN_GROW_EVERY)  # (m,)
-                cand = centre + self.rng.uniform(-1, 1, (m, 2)) * (half + grow[:, None])  # (m, 2)
-                ok = area.contains(cand)
-                ok[ok] = taken.clear(cand[ok])
-                if len(self.walls) and ok.any():
-                    k = np.flatnonzero(ok)
-                    ok[k] = (nearest_walls(cand[k], self.walls)[2] > cfg.radius) & ~segments_cross(
-                        np.repeat(centre[None], len(k), axis=0), cand[k], self.walls)
-                if ok.any():
-                    first = int(np.argmax(ok))
-                    self.rng.bit_generator.state = state
-                    self.rng.uniform(-1, 1, (first + 1, 2))  # the tries up to the one taken
-                    positions[p], valid[p] = cand[first], True
-                    taken.add(cand[first])
-                    break
-                attempt, batch = attempt + m, batch * 4
-            full[ci] = not valid[p]
+            place = self._find_place(ci, area, taken)
+            if place is not None:
+                positions[p], valid[p] = place, True
+                taken.add(place)
+            full[ci] = place is None
         self._report(valid)
         return positions, valid
+
+    def _find_place(self, ci: int, area: WalkableArea, taken) -> np.ndarray | None:
+        """A place (2,) for a new agent of cluster `ci`: the first of up to SPAWN_ATTEMPTS uniform draws in its
+        box (grown by spawn_spacing every SPAWN_GROW_EVERY tries) on the walkable area, `taken.clear`, farther
+        than `radius` from every wall and in sight of the box centre; None when none is."""
+        cfg, c = self.config, self.scenario.agents[ci]
+        centre, half = np.array([c.x, c.y]), np.array([c.dx, c.dy]) / 2
+        attempt, batch = 0, 4
+        while attempt < SPAWN_ATTEMPTS:
+            # draw a batch of tries at once; keep the generator where one-by-one drawing would leave it
+            m = min(batch, SPAWN_ATTEMPTS - attempt)
+            state = self.rng.bit_generator.state
+            grow = cfg.spawn_spacing * (np.arange(attempt, attempt + m) // SPAWN_GROW_EVERY)  # (m,)
+            cand = centre + self.rng.uniform(-1, 1, (m, 2)) * (half + grow[:, None])  # (m, 2)
+            ok = area.contains(cand)
+            ok[ok] = taken.clear(cand[ok])
+            if len(self.walls) and ok.any():
+                k = np.flatnonzero(ok)
+                ok[k] = (nearest_walls(cand[k], self.walls)[2] > cfg.radius) & ~segments_cross(
+                    np.repeat(centre[None], len(k), axis=0), cand[k], self.walls)
+            if ok.any():
+                first = int(np.argmax(ok))
+                self.rng.bit_generator.state = state
+                self.rng.uniform(-1, 1, (first + 1, 2))  # the tries up to the one taken
+                return cand[first]
+            attempt, batch = attempt + m, batch * 4
+        return None
 
     def _check_room(self, area: WalkableArea) -> None:
         """Raise ScenarioError for a cluster whose box centre is off the walkable area, or for more pedestrians
@@ -560,25 +646,171 @@ class Crowd:
             warnings.warn(note, RuntimeWarning, stacklevel=4)
         self.spawn_report = SpawnReport(len(valid), int(valid.sum()), per_cluster, notes)
 
-    def _make_groups(self) -> np.ndarray:
-        """Group id per agent: within each cluster, sizes ~ Poisson(lambda) | >= 1; a leader and its nearest
-        unassigned cluster mates form a group (pedsim_simulator's AgentGroup::divideAgents)."""
+    def _make_groups(self) -> tuple[np.ndarray, int]:
+        """Group id per agent (P,) and the next free id: within each cluster, sizes ~ Poisson(lambda) | >= 1
+        (`_divide`)."""
         groups = np.arange(len(self.cluster))
         next_id = 0
         for ci in range(len(self.scenario.agents)):
-            free = np.flatnonzero((self.cluster == ci) & self.valid)  # (F,) ascending, not yet in a group
-            while len(free):
-                size = 0
-                while size == 0:
-                    size = int(self.rng.poisson(self.config.group_size_lambda))
-                rest = free[1:]
-                dist = np.linalg.norm(self.positions[rest] - self.positions[free[0]], axis=1)  # (F - 1,)
-                chosen = np.zeros(len(rest), dtype=bool)
-                chosen[_smallest_stable(dist, size - 1)] = True
-                groups[free[0]] = groups[rest[chosen]] = next_id
-                next_id += 1
-                free = rest[~chosen]
-        return groups
+            next_id = self._divide(np.flatnonzero((self.cluster == ci) & self.valid), groups, next_id)
+        return groups, next_id
+
+    def _divide(self, free: np.ndarray, groups: np.ndarray, next_id: int) -> int:
+        """Divide the agents `free` (ascending indices, one cluster's) into groups: sizes ~ Poisson(lambda) | >= 1,
+        a leader and its nearest unassigned mates form a group (pedsim_simulator's AgentGroup::divideAgents).
+        Writes their ids, from `next_id` on, into `groups` (P,); returns the next free id."""
+        while len(free):
+            size = 0
+            while size == 0:
+                size = int(self.rng.poisson(self.config.group_size_lambda))
+            rest = free[1:]
+            dist = np.linalg.norm(self.positions[rest] - self.positions[free[0]], axis=1)  # (F - 1,)
+            chosen = np.zeros(len(rest), dtype=bool)
+            chosen[_smallest_stable(dist, size - 1)] = True
+            groups[free[0]] = groups[rest[chosen]] = next_id
+            next_id += 1
+            free = rest[~chosen]
+        return next_id
+
+    # ------------------------------------------------------------------------- sources and sinks
+    def _spawn_sources(self, robot_position) -> None:
+        """Every source adds its n pedestrians (adults, as pedsim_ros's spawnCallback) in its box, with its route,
+        placed as at the start (`_find_place`) `spawn_spacing` from the live agents and `spawn_robot_clearance` from
+        the robot, and divided into groups; the live count stays within MAX_AGENTS. What cannot be placed is
+        counted in `spawn_missed` (a warning the first time per source)."""
+        cfg, sc = self.config, self.scenario
+        disc = None if robot_position is None else (np.asarray(robot_position, np.float64), cfg.spawn_robot_clearance)
+        for ci in self._sources:
+            want = sc.agents[ci].n
+            n = max(0, min(want, MAX_AGENTS - int(self.valid.sum())))
+            if n == 0:
+                self._missed(ci, want, f"the live pedestrians are at the limit of {MAX_AGENTS}")
+                continue
+            speeds = np.clip(self.rng.normal(cfg.speed_mean, cfg.speed_std, n), cfg.speed_min, cfg.speed_max)  # (n,)
+            taken = _KeepApart(self.positions[self.valid], cfg.spawn_spacing, disc)
+            places = []
+            for _ in range(n):
+                place = self._find_place(ci, self.area, taken)
+                if place is None:
+                    break
+                places.append(place)
+                taken.add(place)
+            if len(places) < want:
+                self._missed(ci, want - len(places), f"no free place {cfg.spawn_spacing:g} m from the others and "
+                             f"{cfg.spawn_robot_clearance:g} m from the robot" if len(places) < n else
+                             f"the live pedestrians are at the limit of {MAX_AGENTS}")
+            if places:
+                rows = self._append(ci, np.array(places), speeds[:len(places)])
+                self._next_group = self._divide(rows, self.groups, self._next_group)
+                self._enter_leg(rows)
+                self.entered += len(rows)
+
+    def _missed(self, ci: int, count: int, why: str) -> None:
+        if self.spawn_missed[ci] == 0:
+            warnings.warn(f"{_cluster_name(self.scenario, ci)}: at t = {self.time:.2f} s {count} of its "
+                          f"{self.scenario.agents[ci].n} new pedestrians were not added: {why} (further misses of "
+                          "this source are only counted)", RuntimeWarning, stacklevel=5)
+        self.spawn_missed[ci] += count
+
+    def _append(self, ci: int, positions: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+        """Append agents of cluster `ci` at `positions` (K, 2) with desired `speeds` (K,), standing, adults, at the
+        start of the route; returns their rows (K,)."""
+        k, p = len(positions), len(self.positions)
+        new = {"cluster": np.full(k, ci), "types": np.zeros(k, dtype=np.int64), "desired_speeds": speeds,
+               "radii": np.full(k, self.config.body_radius), "positions": positions, "velocities": np.zeros((k, 2)),
+               "valid": np.ones(k, dtype=bool), "groups": np.arange(p, p + k), "leg": np.zeros(k, dtype=np.int64),
+               "completed": np.zeros(k, dtype=np.int64), "status": np.full(k, _IDLE),
+               "ids": np.arange(self._next_id, self._next_id + k), "shop": np.full(k, -1, dtype=np.int64),
+               "shop_target": np.zeros((k, 2)), "shop_since": np.full(k, np.nan),
+               "shop_lose": np.zeros(k, dtype=bool)}
+        for name in _PER_AGENT:
+            old = getattr(self, name)
+            setattr(self, name, np.concatenate([old, new[name].astype(old.dtype)]))
+        self._next_id += k
+        return np.arange(p, p + k)
+
+    def _remove_at_sinks(self) -> None:
+        """Remove (valid False) every walking agent whose current waypoint is a sink and that is inside its radius
+        (pedsim_simulator's Scene::moveAllAgents, after the move); compact the arrays when removed rows pile up."""
+        target = self._target_index()
+        heading = np.flatnonzero(self.valid & (self.status == _WALKING) & (self.shop < 0)
+                                 & self.waypoint_sink[target])
+        d = np.linalg.norm(self.positions[heading] - self.waypoint_pos[target[heading]], axis=1)
+        gone = heading[d < self.waypoint_r[target[heading]]]
+        if len(gone) == 0:
+            return
+        self.valid[gone] = False
+        self.velocities[gone] = 0.0
+        self.status[gone] = _IDLE
+        self.removed += len(gone)
+        dead = int(np.count_nonzero(~self.valid))
+        if dead > max(COMPACT_MIN, len(self.valid) - dead):
+            self._compact()
+
+    def _compact(self) -> None:
+        """Drop the rows of agents out of the simulation; queue lines follow, group ids are renumbered."""
+        keep = self.valid.copy()
+        row = np.cumsum(keep) - 1  # (P,) new row of each kept agent
+        for name in _PER_AGENT:
+            setattr(self, name, getattr(self, name)[keep])
+        self.queue_lines = [[int(row[p]) for p in line] for line in self.queue_lines]  # lines hold live agents
+        self.groups = np.unique(self.groups, return_inverse=True)[1].reshape(-1).astype(np.int64)
+        self._next_group = int(self.groups.max()) + 1 if len(self.groups) else 0
+
+    # ------------------------------------------------------------------------------------- shopping
+    def _update_shopping(self, dt: float) -> None:
+        """pedsim_simulator's AgentStateMachine for attractions, all agents at once from the state at the step's
+        start. An agent that neither shops nor queues (walking to a queue or in one) starts shopping when a member
+        of its group shops (at that member's attraction), else with probability
+        shop_probability x strength x (1 - d / shop_range) x dt at the closest attraction (centre distance d <
+        shop_range). A shopping agent stops when a group member stopped at the step before, else with probability
+        shop_leave_probability x dt; its group's other shoppers stop at the next step. A new shopper walks to a
+        uniform point of the area; after shop_dwell s within shop_reach_distance of it, to a point a
+        N(0, shop_offset_std) distance away in one of the 8 compass directions (kept when shorter than sqrt(2) m),
+        clamped to the area. (pedsim_ros's angle draw returns the index 0-8 of its list of angles as degrees:
+        here the angle it lists.)"""
+        cfg = self.config
+        shopping = self.valid & (self.shop >= 0)  # (P,)
+        free = self.valid & (self.shop < 0) & (self.status != _TO_QUEUE) & (self.status != _IN_QUEUE)
+        # the attraction a group shops at: its lowest-index shopper's that has not been told to stop
+        leaders = np.flatnonzero(shopping & ~self.shop_lose)[::-1]  # descending, so the lowest index is written last
+        group_shop = np.full(max(len(self.groups), int(self.groups.max(initial=-1)) + 1), -1, dtype=np.int64)
+        group_shop[self.groups[leaders]] = self.shop[leaders]
+        inherit = free & (group_shop[self.groups] >= 0)
+        chance = np.flatnonzero(free & ~inherit)
+        d, nearest = self._attraction_tree.query(self.positions[chance])  # (K,), (K,) closest centre
+        p = cfg.shop_probability * self.attraction_strength[nearest] * np.maximum(1 - d / cfg.shop_range, 0.0) * dt
+        start_by_chance = self.rng.random(len(chance)) < np.clip(p, 0.0, 1.0)
+        stopping = np.flatnonzero(shopping)
+        stop = stopping[self.shop_lose[stopping] | (self.rng.random(len(stopping)) < cfg.shop_leave_probability * dt)]
+        # stops first: the group's other shoppers are told
+        if len(stop):
+            told = np.isin(self.groups, self.groups[stop]) & shopping
+            self.shop_lose[told] = True
+            self.shop[stop], self.shop_lose[stop], self.shop_since[stop] = -1, False, np.nan
+        starters = np.concatenate([chance[start_by_chance], np.flatnonzero(inherit)])
+        at = np.concatenate([nearest[start_by_chance], group_shop[self.groups[inherit]]])
+        if len(starters):
+            order = np.argsort(starters, kind="stable")
+            starters, at = starters[order], at[order]
+            self.shop[starters], self.shop_lose[starters], self.shop_since[starters] = at, False, np.nan
+            self.shop_target[starters] = self.attraction_pos[at] + self.rng.uniform(-1, 1, (len(at), 2)) * \
+                self.attraction_half[at]
+        # shoppers who stood at their point for shop_dwell s move on
+        shoppers = np.flatnonzero(self.valid & (self.shop >= 0))
+        near = np.linalg.norm(self.positions[shoppers] - self.shop_target[shoppers], axis=1) <= cfg.shop_reach_distance
+        arrived = shoppers[near & np.isnan(self.shop_since[shoppers])]
+        self.shop_since[arrived] = self.time
+        done = shoppers[near & (self.time - self.shop_since[shoppers] >= cfg.shop_dwell)]
+        if len(done):
+            radius = self.rng.normal(0.0, cfg.shop_offset_std, len(done))  # (D,)
+            angle = np.deg2rad(45.0 * self.rng.integers(0, 8, len(done)))
+            offset = radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)  # (D, 2)
+            offset[np.sum(offset * offset, axis=1) < 2.0] = 0.0
+            a = self.shop[done]
+            lo, hi = self.attraction_pos[a] - self.attraction_half[a], self.attraction_pos[a] + self.attraction_half[a]
+            self.shop_target[done] = np.clip(self.shop_target[done] + offset, lo, hi)
+            self.shop_since[done] = np.nan
 
     # -------------------------------------------------------------------------------------- routing
     def _enter_leg(self, agents: np.ndarray) -> None:
@@ -598,12 +830,14 @@ class Crowd:
         return self.route_target[self.cluster, np.minimum(self.leg, self.route_target.shape[1] - 1)]
 
     def _update_routes(self) -> np.ndarray:
-        """Move agents on along their routes; return each agent's target point (P, 2) (NaN: none)."""
+        """Move agents on along their routes; return each agent's route target point (P, 2) (NaN: none)."""
         cfg = self.config
         target_idx = self._target_index()
-        walking = np.flatnonzero(self.status == _WALKING)
+        walking = np.flatnonzero((self.status == _WALKING) & (self.shop < 0))  # shoppers keep their route entry
         reached = np.linalg.norm(self.positions[walking] - self.waypoint_pos[target_idx[walking]], axis=1)
-        self._advance(walking[reached < self.waypoint_r[target_idx[walking]]])
+        # an agent heading for a sink does not move on: it is removed after the move (`_remove_at_sinks`)
+        self._advance(walking[(reached < self.waypoint_r[target_idx[walking]])
+                              & ~self.waypoint_sink[target_idx[walking]]])
         for q, line in enumerate(self.queue_lines):
             if line and np.isinf(self.service_end[q]):
                 if np.linalg.norm(self.positions[line[0]] - self.queue_pos[q]) < cfg.queue_head_radius:
@@ -679,17 +913,25 @@ class Crowd:
     # ------------------------------------------------------------------------------------------- step
     def step(self, dt: float, robot_position=None, robot_velocity=None, robot_radius: float = RobotSpec().radius) -> None:
         """Advance the crowd by dt seconds; the robot (world frame position (2,), velocity (2,), body radius)
-        repels."""
+        repels. In order: sources whose spawn is due add pedestrians, shopping starts and stops, routes move on,
+        forces and the move, then sinks remove the agents inside them."""
         if not (np.isfinite(dt) and dt > 0):
             raise CrowdFMError(f"Crowd.step dt must be a positive finite number, got {dt!r}")
         for name, value in (("robot_position", robot_position), ("robot_velocity", robot_velocity)):
             if value is not None and not np.all(np.isfinite(np.asarray(value, dtype=float))):
                 raise CrowdFMError(f"Crowd.step {name} must be finite, got {value!r}")
         cfg = self.config
+        while self._sources and self.time >= self._next_spawn - SPAWN_EPS:
+            self._spawn_sources(robot_position)
+            self._next_spawn += self.scenario.spawn_period
+        if len(self.attraction_pos):
+            self._update_shopping(dt)
         targets = self._update_routes()
+        shopping = self.shop >= 0  # (P,) only valid agents shop
+        targets[shopping] = self.shop_target[shopping]
         to_target = targets - self.positions
         dist = np.linalg.norm(to_target, axis=1)
-        has = np.isfinite(dist) & (dist > 1e-9)
+        has = np.isfinite(dist) & (dist > 1e-9) & ~(shopping & (dist < cfg.shop_point_radius))
         direction = np.zeros_like(self.positions)
         direction[has] = to_target[has] / dist[has, None]
         speed = self.desired_speeds.copy()
@@ -701,13 +943,13 @@ class Crowd:
         active = self.valid
         pairs = neighbour_pairs(self.positions, cfg.neighbour_range, active)
         close = neighbour_pairs(self.positions, max(2 * cfg.body_radius, cfg.group_overlap_distance), active)
-        accel = (
-            desired
-            + social_forces(self.positions, self.velocities, cfg, active, robot_position, robot_velocity, pairs)
-            + contact_forces(self.positions, self.radii, close, cfg.contact_weight)
-            + self._group_forces(direction, *close)
-            + self.rng.normal(0.0, cfg.random_weight, self.positions.shape)
-        )
+        social = social_forces(self.positions, self.velocities, cfg, active, robot_position, robot_velocity, pairs)
+        contact = contact_forces(self.positions, self.radii, close, cfg.contact_weight)
+        group = self._group_forces(direction, *close)
+        noise = self.rng.normal(0.0, cfg.random_weight, self.positions.shape)
+        # shoppers feel no social (robot included), group or random force (pedsim's ShoppingPlanner::setAgent)
+        social[shopping] = group[shopping] = noise[shopping] = 0.0
+        accel = desired + social + contact + group + noise
         if len(self.walls):
             nearest = nearest_walls(self.positions, self.walls)
             accel += obstacle_forces(self.positions, nearest, cfg) + self._along_wall(direction, nearest)
@@ -728,6 +970,8 @@ class Crowd:
             velocities[blocked] = self._slide(self.positions[blocked], velocities[blocked])
         self.positions, self.velocities = new_positions, velocities
         self.time += dt
+        if self.waypoint_sink.any():
+            self._remove_at_sinks()
 
     def _slide(self, positions: np.ndarray, velocities: np.ndarray) -> np.ndarray:
         """Velocities (B, 2) with the component into the nearest wall removed."""

@@ -202,6 +202,11 @@ class GlobalPlanner:
                 self._fields.popitem(last=False)
         return self._fields[goal_node]
 
+    def cost_field(self, goal) -> np.ndarray:
+        """(nx, ny) cost of the grid path from every cell to `goal` (2,) (snapped to the nearest free cell), m;
+        inf where there is none."""
+        return self._field(self._snap(_point("goal", goal)))[0].reshape(self.grid.shape)
+
     def cost(self, start, goal) -> float:
         """Cost of the grid path (soft-cost-weighted length, m) from `start` (2,) to `goal` (2,); inf if none."""
         start, goal = _point("start", start), _point("goal", goal)

@@ -1,32 +1,54 @@
 """PEDSIM scenario files and named worlds (ARCHITECTURE.md "Simulator").
 
-A scenario is static: walls as segments, waypoints and queues, agent clusters with their routes, the robot's
-start and goal, and the map bounds. `crowd.py` turns the clusters into moving pedestrians.
+A scenario is static: walls as segments, waypoints and queues, attractions, agent clusters (and sources, clusters
+that keep adding pedestrians) with their routes, the robot's start and goal, and the map bounds. `crowd.py` turns
+the clusters into moving pedestrians.
 
     scenario = load_scenario("cumberland_35")              # a named world on the scenario path
     scenario = load_scenario("my_world.xml", agents=45)    # a file, cluster counts rescaled to 45 pedestrians
 
-The XML format (../shared/data/README.md): ``<obstacle x1 y1 x2 y2/>``, ``<waypoint id x y r/>``,
-``<queue id x y direction/>``, ``<agent x y n dx dy type>`` with ``<addwaypoint id/>`` / ``<addqueue id/>``
-children. Agent type 2 is the robot (not a pedestrian); its cluster is dropped. The file is read with expat
-(the parser under ``xml.etree``) so that every error can name its line.
+The XML format is pedsim_ros's (its ``pedsim_simulator/src/scenarioreader.cpp``; ../shared/data/README.md): the
+root ``<scenario>`` or ``<welcome>``; ``<obstacle x1 y1 x2 y2/>``; ``<waypoint id x y r b/>`` (behaviour b: 0
+simple, 1 source, 2 sink: an agent heading for a sink is removed once inside its radius); ``<queue id x y
+direction/>``; ``<attraction id x y width height strength/>`` (a shopping area, see `crowd.py`); ``<agent x y n dx
+dy type>`` and ``<source x y n dx dy type>`` (an agent cluster that also adds n new pedestrians every
+`Scenario.spawn_period` seconds) with ``<addwaypoint id/>`` / ``<addqueue id/>`` children. Agent type 2 is the
+robot (not a pedestrian); its cluster is dropped and its position is the robot's start when the file has no
+``robot_start`` waypoint. The root may carry ``spawn_period="S"`` (crowdfm's; pedsim_ros takes it from the ROS
+parameter of that name, 5 s by default). Any other element is ignored with a warning naming it and its line, as
+pedsim_ros ignores it (its children are read as if it were not there); a known element with a bad attribute or
+in the wrong place is an error naming the line. The file is read with expat (the parser under ``xml.etree``) so
+that every message can name its line.
+
+Start and goal, in this order: the caller's (x, y), the file's ``robot_start`` / ``robot_goal`` waypoints, the
+paper's defaults (`DEFAULT_START_GOAL`), for the start the robot agent's position, and otherwise (or when the caller
+says "auto") a pair far apart along the global path picked from the seed (`crowdfm.sim.endpoints`).
+`Scenario.start_from` / `goal_from` say which.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.parsers import expat
 
 import numpy as np
 
-from crowdfm.errors import ScenarioError
+from crowdfm.errors import ScenarioError, ScenarioWarning
 from crowdfm.paths import WORLDS_DIR, shared_subdir
 
 ROBOT_TYPE = 2
 AGENT_TYPES = {0: "adult", 1: "child", 2: "robot", 3: "elder"}
+WAYPOINT_BEHAVIOURS = {0: "simple", 1: "source", 2: "sink"}
+"""pedsim's Twaypoint::Behavior, the ``b`` attribute of <waypoint> (absent: 0); only a sink changes anything"""
+SINK = 2
+DEFAULT_SPAWN_PERIOD = 5.0
+"""seconds between two spawns of every <source> (pedsim_ros's spawn_period parameter's default)"""
+AUTO = "auto"
+"""start or goal picked far apart on the map from the seed (`crowdfm.sim.endpoints`)"""
 DEFAULT_WAYPOINT_RADIUS = 1.0
 """arrival radius of a waypoint that has no ``r`` (PEDSIM reads a missing r as 0, which no agent can reach)"""
 ROBOT_RADIUS = 0.3
@@ -46,6 +68,12 @@ MAX_ROUTE = 1_000
 """route entries per cluster"""
 MAX_WAYPOINTS = 10_000
 """waypoints and queues per scenario"""
+MAX_ATTRACTIONS = 1_000
+"""attractions per scenario (every agent looks for the closest one at every step)"""
+MAX_UNKNOWN_WARNINGS = 20
+"""unknown elements warned about one by one; the rest are counted in one more warning"""
+MIN_SPAWN_PERIOD = 0.1
+"""shortest spawn_period, s (one control step)"""
 MAX_WALLS = 20_000
 """wall segments per scenario (the LiDAR and the crowd test every wall at every step)"""
 MAX_COORDINATE = 1e6
@@ -93,6 +121,26 @@ class Waypoint:
     """centre y, m"""
     r: float
     """arrival radius, m: an agent closer than this moves on to its next route entry"""
+    behaviour: int = 0
+    """one of WAYPOINT_BEHAVIOURS: 2 (SINK) removes an agent heading for it once inside its radius"""
+
+
+@dataclass(frozen=True)
+class Attraction:
+    id: str
+    """name (pedsim_ros keeps the last of equal names; here a duplicate is an error)"""
+    x: float
+    """centre x, m"""
+    y: float
+    """centre y, m"""
+    width: float
+    """extent along x, m (a shopping agent walks to points inside the rectangle)"""
+    height: float
+    """extent along y, m"""
+    strength: float
+    """attraction strength: the chance to start shopping per second is 0.02 x strength x (1 - d / 7 m)"""
+    line: int = 0
+    """line of its element in the scenario file (0: not read from a file)"""
 
 
 @dataclass(frozen=True)
@@ -125,6 +173,9 @@ class AgentCluster:
     """route entries ("waypoint", id) or ("queue", id), cycled through in order"""
     line: int = 0
     """line of its <agent> element in the scenario file (0: not read from a file)"""
+    spawning: bool = False
+    """a <source>: besides its n pedestrians at the start it adds n more (adults, as pedsim_ros) every
+    `Scenario.spawn_period` seconds, in the same box, with the same route"""
 
 
 @dataclass
@@ -147,14 +198,37 @@ class Scenario:
     """(xmin, ymin, xmax, ymax) of the walls and waypoints"""
     source: str
     """where it came from: a file path or a generator description"""
+    attractions: dict[str, Attraction] = field(default_factory=dict)
+    """shopping areas by id"""
+    spawn_period: float = DEFAULT_SPAWN_PERIOD
+    """seconds between two spawns of every spawning cluster (<source>)"""
+    robot_agent: tuple[float, float] | None = None
+    """position of the file's robot <agent> (type 2), if it has one"""
+    start_from: str = ""
+    """where the start came from: "given", "file", "paper default", "robot agent" or "auto" (set by
+    `finish_scenario`)"""
+    goal_from: str = ""
+    """where the goal came from, as `start_from`"""
+    warnings: list[str] = field(default_factory=list)
+    """what reading the file warned about (unknown elements)"""
 
     @property
     def num_pedestrians(self) -> int:
+        """pedestrians at the start (sources add more later)"""
         return sum(c.n for c in self.agents)
+
+    @property
+    def varying(self) -> bool:
+        """whether the number of pedestrians changes during an episode (a source with n > 0, or a sink)"""
+        return any(c.spawning and c.n for c in self.agents) or any(w.behaviour == SINK for w in self.waypoints.values())
 
 
 # ---------------------------------------------------------------------------------------------------- parsing
-_CHILDREN = {"scenario": {"obstacle", "waypoint", "queue", "agent"}, "agent": {"addwaypoint", "addqueue"}}
+_ROOTS = ("scenario", "welcome")
+_TOP = {"obstacle", "waypoint", "queue", "attraction", "agent", "source"}
+_ROUTE = {"addwaypoint", "addqueue"}
+_CHILDREN = {"scenario": _TOP, "welcome": _TOP, "agent": _ROUTE, "source": _ROUTE}
+_KNOWN = {*_ROOTS, *_TOP, *_ROUTE}
 
 
 @dataclass
@@ -167,14 +241,15 @@ class _Element:
 _LIMITS = {  # counted element -> (limit, what it counts)
     "obstacle": (MAX_WALLS, "wall segments"),
     "waypoint": (MAX_WAYPOINTS, "waypoints and queues"),
-    "agent": (MAX_CLUSTERS, "agent clusters"),
+    "attraction": (MAX_ATTRACTIONS, "attractions"),
+    "agent": (MAX_CLUSTERS, "agent clusters (<agent> and <source>)"),
     "route": (MAX_ROUTE, "route entries in one cluster"),
 }
 
 
 def _count_element(path: Path, el: _Element, count: dict[str, int]) -> None:
     """Count `el` in `count` and raise ScenarioError at the first element over its limit (`_LIMITS`)."""
-    key = {"queue": "waypoint", "addwaypoint": "route", "addqueue": "route"}.get(el.tag, el.tag)
+    key = {"queue": "waypoint", "source": "agent", "addwaypoint": "route", "addqueue": "route"}.get(el.tag, el.tag)
     if key == "agent":
         count["route"] = 0
     count[key] += 1
@@ -183,27 +258,42 @@ def _count_element(path: Path, el: _Element, count: dict[str, int]) -> None:
         raise ScenarioError(f"{path}:{el.line}: <{el.tag}> is one too many: more than {limit} {what} per scenario")
 
 
-def _read_elements(path: Path) -> list[_Element]:
-    """All elements of the file in document order, nesting checked against `_CHILDREN` and counts against
-    the size limits (`_LIMITS`) as they are read."""
+def _read_elements(path: Path) -> tuple[list[_Element], list[str]]:
+    """The known elements of the file in document order, nesting checked against `_CHILDREN` and counts against
+    the size limits (`_LIMITS`) as they are read; and a warning per unknown element (the first
+    MAX_UNKNOWN_WARNINGS, then one line counting the rest). An unknown element is skipped, and its children are
+    read as children of its nearest known ancestor (a document whose root is unknown reads as a <scenario>)."""
     out: list[_Element] = []
-    stack: list[_Element] = []
+    notes: list[str] = []
+    unknown = 0
+    stack: list[str | None] = []  # tags of the open elements, None for an unknown one
     count = dict.fromkeys(_LIMITS, 0)
     parser = expat.ParserCreate()
 
     def start(tag, attrs):
-        el = _Element(tag, dict(attrs), parser.CurrentLineNumber)
-        parent = stack[-1].tag if stack else None
-        allowed = {"scenario"} if parent is None else _CHILDREN.get(parent, set())
+        nonlocal unknown
+        line = parser.CurrentLineNumber
+        known = [t for t in stack if t is not None]
+        parent = known[-1] if known else ("scenario" if stack else None)
+        if tag not in _KNOWN:
+            unknown += 1
+            if unknown <= MAX_UNKNOWN_WARNINGS:
+                where = f"inside <{parent}>" if parent else "as the root (read as a <scenario>)"
+                notes.append(f"{path}:{line}: unknown element <{tag}> {where} ignored, as pedsim_ros does "
+                             f"(known: {', '.join(sorted(_KNOWN))})")
+            stack.append(None)
+            return
+        allowed = set(_ROOTS) if parent is None else _CHILDREN.get(parent, set())
         if tag not in allowed:
             where = f"inside <{parent}>" if parent else "as the root"
             raise ScenarioError(
-                f"{path}:{el.line}: unknown element <{tag}> {where} (allowed: {', '.join(sorted(allowed)) or 'none'})"
+                f"{path}:{line}: <{tag}> is not allowed {where} (allowed there: {', '.join(sorted(allowed)) or 'none'})"
             )
-        if tag != "scenario":
+        el = _Element(tag, dict(attrs), line)
+        if tag not in _ROOTS:
             _count_element(path, el, count)
         out.append(el)
-        stack.append(el)
+        stack.append(tag)
 
     def end(tag):
         stack.pop()
@@ -218,7 +308,9 @@ def _read_elements(path: Path) -> list[_Element]:
         parser.Parse(data, True)
     except expat.ExpatError as e:
         raise ScenarioError(f"{path}:{e.lineno}: malformed XML: {expat.ErrorString(e.code)} (column {e.offset})") from e
-    return out
+    if unknown > MAX_UNKNOWN_WARNINGS:
+        notes.append(f"{path}: {unknown - MAX_UNKNOWN_WARNINGS} more unknown elements ignored")
+    return out, notes
 
 
 def _attr(path: Path, el: _Element, key: str, kind=float, default=None):
@@ -249,17 +341,24 @@ def _attr(path: Path, el: _Element, key: str, kind=float, default=None):
 
 
 def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
-    """Read a PEDSIM scenario XML into a Scenario (start/goal from robot_start/robot_goal waypoints if any)."""
+    """Read a PEDSIM scenario XML into a Scenario (start/goal from robot_start/robot_goal waypoints if any).
+    Unknown elements are warned about (ScenarioWarning, also kept in `Scenario.warnings`)."""
     path = Path(path)
     walls: list[list[float]] = []
     waypoints: dict[str, Waypoint] = {}
     queues: dict[str, Queue] = {}
+    attractions: dict[str, Attraction] = {}
     clusters: list[AgentCluster] = []
     route_refs: list[tuple[AgentCluster, _Element]] = []
+    robot_agent = None
+    spawn_period = DEFAULT_SPAWN_PERIOD
     pedestrians = 0
-    for el in _read_elements(path):
+    elements, notes = _read_elements(path)
+    for el in elements:
         a = lambda key, kind=float, default=None: _attr(path, el, key, kind, default)  # noqa: E731
-        if el.tag == "scenario":
+        if el.tag in _ROOTS:
+            if "spawn_period" in el.attrs:
+                spawn_period = check_spawn_period(a("spawn_period"), f"{path}:{el.line}: <{el.tag}> spawn_period")
             continue
         if el.tag == "obstacle":
             walls.append([a("x1"), a("y1"), a("x2"), a("y2")])
@@ -271,24 +370,44 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
                 r = a("r", default=DEFAULT_WAYPOINT_RADIUS)
                 if r < 0:
                     raise ScenarioError(f"{path}:{el.line}: <waypoint id={wid!r}> radius r={r} must be >= 0")
-                waypoints[wid] = Waypoint(wid, a("x"), a("y"), r)
+                b = a("b", int, default=0)
+                if b not in WAYPOINT_BEHAVIOURS:
+                    raise ScenarioError(f"{path}:{el.line}: <waypoint id={wid!r}> behaviour b={b} is unknown "
+                                        f"(known: {WAYPOINT_BEHAVIOURS})")
+                waypoints[wid] = Waypoint(wid, a("x"), a("y"), r, b)
             else:
                 queues[wid] = Queue(wid, a("x"), a("y"), a("direction", default=0.0))
-        elif el.tag == "agent":
+        elif el.tag == "attraction":
+            aid = a("id", str)
+            if aid in attractions:
+                raise ScenarioError(f"{path}:{el.line}: duplicate attraction id {aid!r} (first on line "
+                                    f"{attractions[aid].line})")
+            width, height, strength = a("width"), a("height"), a("strength")
+            if width < 0 or height < 0 or strength < 0:
+                raise ScenarioError(f"{path}:{el.line}: <attraction id={aid!r}> width={width}, height={height}, "
+                                    f"strength={strength} must be >= 0")
+            attractions[aid] = Attraction(aid, a("x"), a("y"), width, height, strength, line=el.line)
+        elif el.tag in ("agent", "source"):
             n, agent_type, dx, dy = a("n", int), a("type", int), a("dx"), a("dy")
             if n < 0 or dx < 0 or dy < 0:
-                raise ScenarioError(f"{path}:{el.line}: <agent> n={n}, dx={dx}, dy={dy} must be >= 0")
+                raise ScenarioError(f"{path}:{el.line}: <{el.tag}> n={n}, dx={dx}, dy={dy} must be >= 0")
             if agent_type not in AGENT_TYPES:
                 raise ScenarioError(
-                    f"{path}:{el.line}: <agent> type={agent_type} is unknown (known: {AGENT_TYPES})"
+                    f"{path}:{el.line}: <{el.tag}> type={agent_type} is unknown (known: {AGENT_TYPES})"
                 )
+            if el.tag == "source" and agent_type == ROBOT_TYPE:
+                raise ScenarioError(f"{path}:{el.line}: <source> type={ROBOT_TYPE} (the robot) cannot spawn: "
+                                    "a <source> spawns pedestrians")
             if agent_type != ROBOT_TYPE:
                 pedestrians += n
                 if pedestrians > MAX_AGENTS:
-                    raise ScenarioError(f"{path}:{el.line}: <agent> n={n} brings the pedestrians to {pedestrians}, "
-                                        f"over the limit of {MAX_AGENTS} per scenario")
-            clusters.append(AgentCluster(a("x"), a("y"), n, dx, dy, agent_type, line=el.line))
-        else:  # addwaypoint / addqueue: nested in an <agent> (checked), so the last cluster read is theirs
+                    raise ScenarioError(f"{path}:{el.line}: <{el.tag}> n={n} brings the pedestrians to "
+                                        f"{pedestrians}, over the limit of {MAX_AGENTS} per scenario")
+            elif robot_agent is None:
+                robot_agent = (a("x"), a("y"))
+            clusters.append(AgentCluster(a("x"), a("y"), n, dx, dy, agent_type, line=el.line,
+                                         spawning=el.tag == "source"))
+        else:  # addwaypoint / addqueue: nested in an <agent> or <source> (checked), so the last cluster is theirs
             a("id", str)
             route_refs.append((clusters[-1], el))
     for cluster, el in route_refs:
@@ -301,6 +420,8 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
         else:
             known = sorted(queues if el.tag == "addqueue" else waypoints)
             raise ScenarioError(f"{path}:{el.line}: <{el.tag} id={ref!r}> names no known id (known: {known})")
+    for note in notes:
+        warnings.warn(note, ScenarioWarning, stacklevel=2)
     wall_array = np.asarray(walls, dtype=np.float64).reshape(-1, 4)  # (W, 4)
     wp_start, wp_goal = waypoints.get("robot_start"), waypoints.get("robot_goal")
     return Scenario(
@@ -313,7 +434,19 @@ def parse_scenario_file(path: str | Path, name: str | None = None) -> Scenario:
         goal=None if wp_goal is None else np.array([wp_goal.x, wp_goal.y]),
         bounds=compute_bounds(wall_array, [(w.x, w.y) for w in waypoints.values()]),
         source=str(path),
+        attractions=attractions,
+        spawn_period=spawn_period,
+        robot_agent=robot_agent,
+        warnings=notes,
     )
+
+
+def check_spawn_period(value, where: str = "spawn_period") -> float:
+    """`value` as a spawn period in seconds: a finite number >= MIN_SPAWN_PERIOD (ScenarioError naming `where`)."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
+    if not (ok and math.isfinite(value) and value >= MIN_SPAWN_PERIOD):
+        raise ScenarioError(f"{where} must be a finite number of seconds >= {MIN_SPAWN_PERIOD:g}, got {value!r}")
+    return float(value)
 
 
 def check_size(scenario: Scenario) -> None:
@@ -323,6 +456,7 @@ def check_size(scenario: Scenario) -> None:
         (scenario.num_pedestrians, MAX_AGENTS, "pedestrians"),
         (len(scenario.walls), MAX_WALLS, "wall segments"),
         (len(scenario.waypoints) + len(scenario.queues), MAX_WAYPOINTS, "waypoints and queues"),
+        (len(scenario.attractions), MAX_ATTRACTIONS, "attractions"),
         (len(scenario.agents), MAX_CLUSTERS, "agent clusters"),
         (max([len(c.route) for c in scenario.agents], default=0), MAX_ROUTE, "route entries in one cluster"),
     ]
@@ -330,6 +464,7 @@ def check_size(scenario: Scenario) -> None:
         if value > limit:
             raise ScenarioError(f"scenario {scenario.name} ({scenario.source}) has {value} {what}, "
                                 f"over the limit of {limit}")
+    check_spawn_period(scenario.spawn_period, f"scenario {scenario.name} ({scenario.source}) spawn_period")
     xmin, ymin, xmax, ymax = scenario.bounds
     size = np.ceil(np.array([xmax - xmin, ymax - ymin]) / GRID_RESOLUTION + 2 * MAP_MARGIN / GRID_RESOLUTION)
     if not size.prod() <= MAX_GRID_CELLS:
@@ -455,8 +590,13 @@ def nearest_walls(points: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np
     return k, closest, np.sqrt(d2[rows, k])
 
 
-def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, goal=None) -> Scenario:
-    """Apply the pedestrian count, fill in start/goal (caller, file, paper defaults) and validate them."""
+def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, goal=None, seed: int = 0,
+                    spawn_period: float | None = None) -> Scenario:
+    """Apply the pedestrian count and the spawn period, fill in start/goal (module docstring: caller, file, paper
+    defaults, robot agent, else "auto" from `seed`) and validate them.
+
+    agents: pedestrians at the start: the n of every cluster, <source>s included, rescaled to sum to it (a
+    source then adds its rescaled n every spawn period); start, goal: (x, y), AUTO or None (the world's)."""
     if agents is not None:
         try:
             integral = not isinstance(agents, bool) and int(agents) == agents
@@ -468,22 +608,42 @@ def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, g
             raise ScenarioError(f"agents={agents} is over the limit of {MAX_AGENTS} pedestrians per scenario")
         for cluster, n in zip(scenario.agents, rescale_counts([c.n for c in scenario.agents], int(agents))):
             cluster.n = n
+    if spawn_period is not None:
+        scenario.spawn_period = check_spawn_period(spawn_period)
     stem = Path(scenario.source).stem
     default = next((sg for prefix, sg in DEFAULT_START_GOAL.items() if stem.startswith(prefix)), (None, None))
+    auto = []
     for which, given in (("start", start), ("goal", goal)):
-        value = given if given is not None else getattr(scenario, which)
+        if isinstance(given, str):
+            if given != AUTO:
+                raise ScenarioError(f"{which} must be two numbers X Y or {AUTO!r}, got {given!r}")
+            auto.append(which)
+            continue
+        value, origin = given, "given"
         if value is None:
-            value = default[0 if which == "start" else 1]
+            value, origin = getattr(scenario, which), "file"
+        if value is None:
+            value, origin = default[0 if which == "start" else 1], "paper default"
         if which == "goal" and given is None and value is not None:
             for prefix, (wrong, right) in GOAL_CORRECTIONS.items():
                 if stem.startswith(prefix) and np.allclose(value, wrong):
                     value = right
+        if value is None and which == "start" and scenario.robot_agent is not None:
+            value, origin = scenario.robot_agent, "robot agent"
         if value is None:
-            raise ScenarioError(
-                f"world {scenario.name} ({scenario.source}) has no robot_{which} waypoint: "
-                f"give one with --{which} X Y"
-            )
+            auto.append(which)
+            continue
         setattr(scenario, which, validate_point(scenario, which, value))
+        setattr(scenario, f"{which}_from", origin)
+    if auto:
+        from crowdfm.sim.endpoints import auto_endpoints  # imports the grid and the crowd, which import this module
+
+        picked = auto_endpoints(scenario, seed, start=None if "start" in auto else scenario.start,
+                                goal=None if "goal" in auto else scenario.goal)
+        for which, value in zip(("start", "goal"), picked):
+            if which in auto:
+                setattr(scenario, which, validate_point(scenario, which, value))
+                setattr(scenario, f"{which}_from", AUTO)
     check_size(scenario)
     return scenario
 
@@ -494,26 +654,57 @@ def load_scenario(
     agents: int | None = None,
     start=None,
     goal=None,
+    seed: int = 0,
+    spawn_period: float | None = None,
 ) -> Scenario:
-    """A named world (see `list_worlds`) or a scenario file, with `agents` pedestrians in total if given
-    (cluster counts rescaled) and the robot's start/goal (caller, else the file, else the paper's)."""
+    """A named world (see `list_worlds`) or a scenario file, with `agents` pedestrians at the start if given
+    (cluster counts rescaled), the robot's start/goal (caller, else the file, else the paper's, else the robot
+    agent's start, else picked far apart from `seed`; "auto" asks for the pick) and the sources' spawn period."""
     path, name = _resolve(name_or_path, scenario_dir)
-    return finish_scenario(parse_scenario_file(path, name), agents=agents, start=start, goal=goal)
+    return finish_scenario(parse_scenario_file(path, name), agents=agents, start=start, goal=goal, seed=seed,
+                           spawn_period=spawn_period)
+
+
+def describe(scenario: Scenario) -> str:
+    """What besides walls, waypoints and clusters a scenario holds, for `crowdfm worlds`: its sources (and
+    spawn period), sinks, attractions, queues, and "no robot start" / "no robot goal" when the pick is automatic."""
+    sources = sum(c.spawning for c in scenario.agents)
+    sinks = sum(w.behaviour == SINK for w in scenario.waypoints.values())
+    parts = [f"{sources} source{'s' * (sources != 1)} (every {scenario.spawn_period:g} s)" if sources else "",
+             f"{sinks} sink{'s' * (sinks != 1)}" if sinks else "",
+             f"{len(scenario.attractions)} attraction{'s' * (len(scenario.attractions) != 1)}"
+             if scenario.attractions else "",
+             f"{len(scenario.queues)} queue{'s' * (len(scenario.queues) != 1)}" if scenario.queues else ""]
+    stem = Path(scenario.source).stem
+    paper = any(stem.startswith(prefix) for prefix in DEFAULT_START_GOAL)
+    if scenario.start is None and scenario.robot_agent is None and not paper:
+        parts.append("no robot start")
+    if scenario.goal is None and not paper:
+        parts.append("no robot goal")
+    return ", ".join(p for p in parts if p)
 
 
 def worlds_command(scenario_dir: str | None = None) -> int:
-    """List the named worlds found on the scenario path with their pedestrian counts.
+    """List the named worlds found on the scenario path with their pedestrian counts and special elements.
+
+    A world with sources and sinks lists its pedestrians at the start; a world without a robot start or goal
+    runs with both picked automatically (`crowdfm run --start auto --goal auto`, the default there).
 
     Args:
         scenario_dir: folder of PEDSIM scenario files searched first (default: $CROWDFM_SCENARIO_PATH, else
             the shared scenarios); the package's own worlds are always listed.
     """
     worlds = list_worlds(scenario_dir)
-    print(f"{'world':<18} {'pedestrians':>11}  file")
+    print(f"{'world':<18} {'pedestrians':>11}  {'elements':<50}  file")
     for name, path in worlds.items():
         try:
-            count = str(parse_scenario_file(path).num_pedestrians)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                scenario = parse_scenario_file(path)
+            count, notes = str(scenario.num_pedestrians), describe(scenario)
+            if caught:
+                notes = ", ".join(p for p in (notes, f"{len(scenario.warnings)} warnings") if p)
         except ScenarioError as e:
-            count = f"error: {e}"
-        print(f"{name:<18} {count:>11}  {path}")
+            count, notes = "error", str(e)
+        print(f"{name:<18} {count:>11}  {notes:<50}  {path}")
     return 0

@@ -8,7 +8,8 @@
 
 The outcome is checked at every simulation substep (docs/ARCHITECTURE.md "The world"); every substep is recorded in
 `frames`, so a trace holds everything needed to recompute the outcome. Within one substep a collision is
-reported before a success (the conservative reading).
+reported before a success (the conservative reading). In a world with sources and sinks the number of pedestrians
+changes: each frame holds the crowd's rows with their `ids`, the LiDAR sees and the tracker reports the valid ones.
 """
 
 from __future__ import annotations
@@ -150,6 +151,7 @@ class World:
             "robot": self.robot.pose.copy(),
             "peds": self.crowd.positions.copy(),
             "ped_valid": self.crowd.valid.copy(),
+            "ped_ids": self.crowd.ids.copy(),
         })
 
     def _check_outcome(self) -> str | None:
