@@ -17,7 +17,8 @@ from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 # seeds 3 and 4 of dwa in the corridor (at least one collision)
 SMALL = dict(planner="dwa", scenario="corridor", episodes=2, seed=3, agents=4, time_limit=20.0)
 EPISODE_KEYS = ["episode", "seed", "outcome", "time", "path_length", "mean_speed", "min_ped_distance",
-                "personal_space_violation", "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact"]
+                "personal_space_violation", "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact",
+                "pedestrians"]
 
 
 def test_parse_overrides():
@@ -309,3 +310,44 @@ def test_a_run_json_from_before_the_crowd_option_resumes(small_run, tmp_path):
     assert run(out=str(out), **SMALL) == 0  # nothing to run: both episodes are there
     with pytest.raises(ConfigError, match="crowd"):
         run(out=str(out), crowd="body", **SMALL)
+
+
+def test_a_world_with_sources_sinks_and_shops_runs_and_records_its_varying_crowd(tmp_path, capsys):
+    out = tmp_path / "arcade"
+    assert run(planner="orca", scenario="arcade", out=str(out), episodes=1, seed=0, time_limit=7.0) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["sources"] == [{"cluster": 0, "n": 2}, {"cluster": 1, "n": 2}] and results["spawn_period"] == 5.0
+    assert results["sinks"] == ["east_out", "west_out"] and results["agents"] == 12
+    assert (results["start_from"], results["goal_from"]) == ("file", "file")
+    (episode,) = results["episodes"]
+    trace = Trace.load(out / "traces" / "episode_0000.npz")
+    assert episode["pedestrians"]["start"] == 12 and episode["outcome"] == outcome_from_trace(trace)
+    if episode["time"] > 5.05:  # a spawn is due at 5 s: 2 more from each source
+        assert episode["pedestrians"]["total"] == 16 and trace.peds.shape[1] == 16
+    assert "pedestrians vary (sources every 5.0 s, sinks east_out, west_out): 12 at the start" in capsys.readouterr().out
+
+
+def test_a_world_without_a_robot_picks_start_and_goal_from_the_seed_and_records_them(tmp_path, capsys):
+    from crowdfm.cli import main
+
+    first = tmp_path / "a"
+    assert run(planner="orca", scenario="atrium", out=str(first), episodes=1, seed=5, time_limit=1.0) == 0
+    results = json.loads((first / "results.json").read_text())
+    assert (results["start_from"], results["goal_from"]) == ("auto", "auto")
+    trace = Trace.load(first / "traces" / "episode_0000.npz")
+    np.testing.assert_allclose(trace.robot[0, :2], results["start"])
+    np.testing.assert_allclose(trace.goal, results["goal"])
+    assert "(auto)" in capsys.readouterr().out
+    # the same seed picks the same pair, through the command line as well; --start auto overrides a world's start
+    again = tmp_path / "b"
+    assert main(["run", "--planner", "orca", "--scenario", "atrium", "--out", str(again), "--episodes", "1",
+                 "--seed", "5", "--time-limit", "1", "--start", "auto", "--goal", "auto"]) == 0
+    assert json.loads((again / "results.json").read_text())["start"] == results["start"]
+    plaza = tmp_path / "c"
+    assert main(["run", "--planner", "orca", "--scenario", "plaza", "--out", str(plaza), "--episodes", "1",
+                 "--time-limit", "1", "--start", "auto"]) == 0
+    results = json.loads((plaza / "results.json").read_text())
+    assert (results["start_from"], results["goal_from"]) == ("auto", "file") and results["goal"] == [18.5, 10.0]
+    with pytest.raises(SystemExit) as bad:  # neither two numbers nor auto: tyro's usage error
+        main(["run", "--planner", "orca", "--scenario", "plaza", "--out", str(tmp_path / "d"), "--start", "far"])
+    assert bad.value.code == 2

@@ -188,3 +188,30 @@ def test_load_rejects_garbage_and_missing_fields(tmp_path):
     np.savez(partial, t=np.zeros(1))
     with pytest.raises(DataError, match="robot"):
         Trace.load(partial)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), frames=st.integers(1, 12))
+def test_frames_whose_crowd_changes_are_placed_by_pedestrian_id(seed, frames):
+    """Trace.from_frames against a plain loop: rows come and go (sources, sinks, compaction), ids never repeat."""
+    rng = np.random.default_rng(seed)
+    records, alive, next_id = [], list(range(int(rng.integers(0, 4)))), None
+    next_id = len(alive)
+    for k in range(frames):
+        alive = [i for i in alive if rng.random() > 0.2]  # some leave (their rows are dropped)
+        born = int(rng.integers(0, 3))
+        alive += list(range(next_id, next_id + born))
+        next_id += born
+        ids = np.array(alive, dtype=np.int64)
+        records.append({"t": k * DT, "robot": np.zeros(3), "peds": rng.normal(size=(len(ids), 2)),
+                        "ped_valid": rng.random(len(ids)) < 0.8, "ped_ids": ids})
+    trace = Trace.from_frames(records, walls=np.zeros((0, 4)), goal=np.zeros(2), robot_radius=0.3,
+                              ped_collision_distance=0.5, goal_radius=1.0, time_limit=100.0, outcome="timeout",
+                              shortest_path_length=0.0)
+    width = max([int(r["ped_ids"].max()) + 1 for r in records if len(r["ped_ids"])], default=0)
+    assert trace.peds.shape == (frames, width, 2) and trace.ped_valid.shape == (frames, width)
+    for k, r in enumerate(records):
+        for row, pid in enumerate(r["ped_ids"]):
+            assert np.array_equal(trace.peds[k, pid], r["peds"][row]) and trace.ped_valid[k, pid] == r["ped_valid"][row]
+        for pid in set(range(width)) - set(r["ped_ids"].tolist()):
+            assert not trace.ped_valid[k, pid] and np.all(trace.peds[k, pid] == 0)

@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from crowdfm.errors import ScenarioError, ScenarioWarning
 from crowdfm.sim import crowd as crowd_module
@@ -21,8 +23,10 @@ from crowdfm.sim.scenario import (
     Scenario,
     Waypoint,
     describe,
+    finish_scenario,
     list_worlds,
     load_scenario,
+    nearest_walls,
     parse_scenario_file,
 )
 from crowdfm.sim.world import World
@@ -125,7 +129,7 @@ def test_size_limits_apply_to_the_new_elements(tmp_path, monkeypatch):
     with pytest.raises(ScenarioError, match=r":12: <attraction> is one too many: more than 3 attractions"):
         parse_scenario_file(write(tmp_path, body))
     # sources count as clusters and their pedestrians count too
-    monkeypatch.setitem(scenario_module._LIMITS, "agent", (2, "agent clusters (<agent> and <source>)"))
+    monkeypatch.setitem(scenario_module._LIMITS, "agent", (2, "agent clusters"))
     body = BOX + ENDS + '<agent x="5" y="5" n="1" dx="1" dy="1" type="0"/>\n' * 2 + \
         '<source x="5" y="5" n="1" dx="1" dy="1" type="0"/>\n'
     with pytest.raises(ScenarioError, match=r"<source> is one too many: more than 2 agent clusters"):
@@ -419,3 +423,24 @@ def test_the_shipped_worlds_with_the_new_elements_are_listed():
     assert arcade.attractions and any(c.spawning for c in arcade.agents) and arcade.varying
     assert any(w.behaviour == 2 for w in arcade.waypoints.values())
     assert atrium.robot_agent is None and atrium.start_from == "auto" and not atrium.varying
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**16), w=st.floats(8.0, 25.0), h=st.floats(6.0, 20.0), pillars=st.integers(0, 4))
+def test_auto_endpoints_in_random_rooms_are_clear_reachable_far_and_reproducible(seed, w, h, pillars):
+    rng = np.random.default_rng(seed)
+    walls = [[0, 0, w, 0], [w, 0, w, h], [w, h, 0, h], [0, h, 0, 0]]
+    for _ in range(pillars):  # 1 m square pillars inside the room
+        x, y = rng.uniform(2, w - 3), rng.uniform(2, h - 3)
+        walls += [[x, y, x + 1, y], [x + 1, y, x + 1, y + 1], [x + 1, y + 1, x, y + 1], [x, y + 1, x, y]]
+    walls = np.array(walls, dtype=float)
+    scenario = Scenario("room", walls, {"a": Waypoint("a", 1.0, 1.0, 1.0)}, {}, [], None, None, (0, 0, w, h), "room")
+    picked = finish_scenario(scenario, seed=seed)  # validates both: on the map, the robot radius clear of walls
+    for point in (picked.start, picked.goal):
+        assert nearest_walls(point[None], walls)[2][0] > 0.3 + 0.3 - 0.1  # AUTO_CLEARANCE, within a cell
+    planner = GlobalPlanner(OccupancyGrid.from_walls(walls, (0, 0, w, h), resolution=0.1, inflation=0.3))
+    assert np.isfinite(planner.cost(picked.start, picked.goal))
+    assert np.linalg.norm(picked.start - picked.goal) > min(w, h) / 2  # far apart in a room
+    again = finish_scenario(Scenario("room", walls, {"a": Waypoint("a", 1.0, 1.0, 1.0)}, {}, [], None, None,
+                                     (0, 0, w, h), "room"), seed=seed)
+    np.testing.assert_array_equal(again.start, picked.start) and np.testing.assert_array_equal(again.goal, picked.goal)

@@ -24,6 +24,21 @@ in line (slot k stands k x spacing behind the head, against the queue direction)
 served for a Gamma(2, 0.5) s time (PEDSIM's Erlang draw) and then released to its next route entry.
 Elders (type 3) stand still, as in pedsim_simulator.
 
+pedsim_ros's other elements (scenario.py reads them):
+- attractions: an agent that neither shops nor queues may start shopping at the closest attraction (pedsim_
+  simulator's AgentStateMachine: probability 0.02 x strength x (1 - d / 7 m) x dt per step, or at once when a
+  member of its group shops) and stops with probability 0.03 x dt per step (its group's other shoppers stop at
+  the next step); while shopping it walks to points inside the attraction's rectangle instead of its route
+  (`_update_shopping`) and feels no social (robot included), group or random force, as pedsim_ros's
+  ShoppingPlanner switches them off. These draws happen only in worlds with attractions.
+- sources: a <source> cluster spawns like an <agent> at the start and adds its n again every
+  `Scenario.spawn_period` seconds (pedsim_ros's spawnCallback: adults, the same route), placed as below and
+  also `spawn_robot_clearance` from the robot (`_spawn_sources`).
+- sinks: an agent whose current route waypoint has behaviour 2 (sink) is removed (`valid` False) once it is
+  inside the waypoint's radius after a move, instead of moving on (pedsim_simulator's Scene::moveAllAgents).
+  Removed rows are dropped when they outnumber the live ones (`_compact`); `ids` follow each pedestrian.
+In a world with none of them the crowd is exactly what it was before they existed (the same random draws).
+
 Spawning: each agent draws up to SPAWN_ATTEMPTS uniform places in its cluster's box (grown by spawn_spacing
 every 40 tries) and takes the first that is `spawn_spacing` from every agent placed before it, farther than
 `radius` from every wall, in sight of the box centre and on the `WalkableArea` (free space reachable from the

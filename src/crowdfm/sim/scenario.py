@@ -242,7 +242,7 @@ _LIMITS = {  # counted element -> (limit, what it counts)
     "obstacle": (MAX_WALLS, "wall segments"),
     "waypoint": (MAX_WAYPOINTS, "waypoints and queues"),
     "attraction": (MAX_ATTRACTIONS, "attractions"),
-    "agent": (MAX_CLUSTERS, "agent clusters (<agent> and <source>)"),
+    "agent": (MAX_CLUSTERS, "agent clusters"),  # <agent> and <source>
     "route": (MAX_ROUTE, "route entries in one cluster"),
 }
 
