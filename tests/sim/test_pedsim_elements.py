@@ -85,11 +85,11 @@ def test_many_unknown_elements_are_counted_in_one_more_warning(tmp_path, monkeyp
 
 
 @pytest.mark.parametrize("body, match", [
-    ('<attraction id="shop" x="5" y="5" width="2" height="2"/>', r":3: <attraction id='shop'> is missing attribute "
-                                                                 r"'strength'"),
+    ('<attraction id="shop" x="5" y="5" width="2" height="2"/>',
+     r":3: <attraction id='shop'> is missing attribute 'strength'"),
     ('<attraction id="shop" x="5" y="5" width="-2" height="2" strength="1"/>', r"width=-2.0.* must be >= 0"),
-    ('<attraction id="s" x="5" y="5" width="2" height="2" strength="1"/>'
-     '<attraction id="s" x="6" y="5" width="2" height="2" strength="1"/>', "duplicate attraction id 's'"),
+    (('<attraction id="s" x="5" y="5" width="2" height="2" strength="1"/>'
+      '<attraction id="s" x="6" y="5" width="2" height="2" strength="1"/>'), "duplicate attraction id 's'"),
     ('<attraction id="s" x="five" y="5" width="2" height="2" strength="1"/>', r"attribute x='five' is not a number"),
     ('<waypoint id="w" x="5" y="5" r="1" b="3"/>', r"<waypoint id='w'> behaviour b=3 is unknown"),
     ('<waypoint id="w" x="5" y="5" r="1" b="sink"/>', r"attribute b='sink' is not a number"),
@@ -97,8 +97,8 @@ def test_many_unknown_elements_are_counted_in_one_more_warning(tmp_path, monkeyp
     ('<source x="5" y="5" n="-1" dx="1" dy="1" type="0"/>', r"<source> n=-1.* must be >= 0"),
     ('<source x="5" y="5" n="1" dx="1" dy="1" type="0"><addwaypoint id="nowhere"/></source>',
      r"<addwaypoint id='nowhere'> names no known id"),
-    ('<waypoint id="w" x="5" y="5" r="1"><attraction id="s" x="5" y="5" width="2" height="2" strength="1"/>'
-     '</waypoint>', r"<attraction> is not allowed inside <waypoint>"),
+    (('<waypoint id="w" x="5" y="5" r="1"><attraction id="s" x="5" y="5" width="2" height="2" strength="1"/>'
+      '</waypoint>'), r"<attraction> is not allowed inside <waypoint>"),
 ])
 def test_malformed_known_elements_keep_precise_errors(tmp_path, body, match):
     path = write(tmp_path, body)
@@ -142,7 +142,7 @@ def test_size_limits_apply_to_the_new_elements(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------- shopping
-def reference_probability(position, attractions, dt, cfg=CrowdConfig()) -> float:
+def reference_probability(position, attractions, dt) -> float:
     """pedsim_simulator's AgentStateMachine::doStateTransition, for one agent: the closest attraction's centre."""
     best, strength = math.inf, 0.0
     for a in attractions:
@@ -360,8 +360,9 @@ def test_fixed_crowds_give_the_same_trace_with_and_without_ids():
     world.reset(seed=0)
     for _ in range(10):
         world.step(0.5, 0.0)
-    kw = dict(walls=world.scenario.walls, goal=world.scenario.goal, robot_radius=0.3, ped_collision_distance=0.5,
-              goal_radius=1.0, time_limit=150.0, outcome="timeout", shortest_path_length=1.0)
+    kw = {"walls": world.scenario.walls, "goal": world.scenario.goal, "robot_radius": 0.3,
+          "ped_collision_distance": 0.5, "goal_radius": 1.0, "time_limit": 150.0, "outcome": "timeout",
+          "shortest_path_length": 1.0}
     with_ids = Trace.from_frames(world.frames, **kw)
     without = Trace.from_frames([{k: v for k, v in f.items() if k != "ped_ids"} for f in world.frames], **kw)
     np.testing.assert_array_equal(with_ids.peds, without.peds)

@@ -636,7 +636,8 @@ def finish_scenario(scenario: Scenario, agents: int | None = None, start=None, g
         setattr(scenario, which, validate_point(scenario, which, value))
         setattr(scenario, f"{which}_from", origin)
     if auto:
-        from crowdfm.sim.endpoints import auto_endpoints  # imports the grid and the crowd, which import this module
+        # here, not at the top: endpoints imports the grid and the crowd, which import this module
+        from crowdfm.sim.endpoints import auto_endpoints
 
         picked = auto_endpoints(scenario, seed, start=None if "start" in auto else scenario.start,
                                 goal=None if "goal" in auto else scenario.goal)
