@@ -445,3 +445,17 @@ def test_auto_endpoints_in_random_rooms_are_clear_reachable_far_and_reproducible
     again = finish_scenario(Scenario("room", walls, {"a": Waypoint("a", 1.0, 1.0, 1.0)}, {}, [], None, None,
                                      (0, 0, w, h), "room"), seed=seed)
     np.testing.assert_array_equal(again.start, picked.start) and np.testing.assert_array_equal(again.goal, picked.goal)
+
+
+def test_an_unreachable_goal_says_how_to_pick_another(tmp_path):
+    # pedsim_ros's corridor.xml and singleagent.xml keep a robot_goal outside their walls; here one in a closed room
+    room = "".join(f'<obstacle x1="{a}" y1="{b}" x2="{c}" y2="{d}"/>\n'
+                   for a, b, c, d in [(20, 20, 26, 20), (26, 20, 26, 26), (26, 26, 20, 26), (20, 26, 20, 20)])
+    path = write(tmp_path, BOX + room + '<waypoint id="robot_start" x="2" y="2" r="1"/>\n'
+                 '<waypoint id="robot_goal" x="23" y="23" r="1"/>\n')
+    with pytest.raises(ScenarioError, match=r"no collision-free path .* \(start from: file, goal from: file\); give "
+                                            r"others with --start X Y / --goal X Y, or --start auto / --goal auto"):
+        World(load_scenario(path)).reset(seed=0)
+    world = World(load_scenario(path, goal="auto"))
+    world.reset(seed=0)
+    assert not (20 < world.scenario.goal[0] < 26 and 20 < world.scenario.goal[1] < 26)

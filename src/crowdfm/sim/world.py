@@ -113,7 +113,13 @@ class World:
         self._track_rng = np.random.default_rng(track_ss)
         self.crowd = Crowd(self.scenario, np.random.default_rng(crowd_ss), self.config.crowd)
         start, goal = np.asarray(self.scenario.start, float), np.asarray(self.scenario.goal, float)
-        self.global_path = self.global_planner.plan(start, goal)
+        try:
+            self.global_path = self.global_planner.plan(start, goal)
+        except ScenarioError as e:
+            sc = self.scenario
+            raise ScenarioError(f"scenario {sc.name} ({sc.source}): {e} (start from: {sc.start_from or 'given'}, goal "
+                                f"from: {sc.goal_from or 'given'}); give others with --start X Y / --goal X Y, or "
+                                "--start auto / --goal auto") from None
         self.shortest_path_length = float(np.sum(np.linalg.norm(np.diff(self.global_path, axis=0), axis=1)))
         ahead = subgoal_on_path(self.global_path, start, 1.0) - start
         theta = float(np.arctan2(ahead[1], ahead[0])) if np.linalg.norm(ahead) > 1e-6 else 0.0
