@@ -476,24 +476,29 @@ def _cluster_name(scenario: Scenario, index: int) -> str:
 
 # -------------------------------------------------------------------------------------------------- crowd
 class _KeepApart:
-    """Where a source's new pedestrian may not stand: within `spacing` of a live agent or of one placed before
-    it, or within a disc (centre (2,), radius) around the robot. Brute force over the live agents: during an
-    episode a handful are placed at a time, and live agents may stand closer than `spacing` (which
-    `_SpacingGrid`'s fixed slots cannot hold)."""
+    """Where a source's new pedestrian may not stand: within `spacing` of a live agent (a KD-tree of them) or of one
+    placed before it, or within a disc (centre (2,), radius) around the robot. (`_SpacingGrid` cannot hold the live
+    agents: they may stand closer than `spacing`, more than its slots per cell.)"""
 
     def __init__(self, points: np.ndarray, spacing: float, disc: tuple[np.ndarray, float] | None = None):
-        self.points, self.spacing, self.disc = np.asarray(points, dtype=np.float64).reshape(-1, 2), spacing, disc
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)  # (N, 2)
+        self.tree = cKDTree(points) if len(points) else None
+        self.placed = np.zeros((0, 2))  # (M, 2) placed since, few
+        self.spacing, self.disc = spacing, disc
 
     def clear(self, points: np.ndarray) -> np.ndarray:
         """(K,) bool: each of `points` (K, 2) is `spacing` from every point held and outside the disc."""
-        d = points[:, None] - self.points[None]  # (K, N, 2)
-        ok = ~np.any(np.sqrt(np.sum(d * d, axis=-1)) < self.spacing, axis=1)
+        ok = np.ones(len(points), dtype=bool)
+        if self.tree is not None:
+            ok &= self.tree.query(points, distance_upper_bound=self.spacing)[0] >= self.spacing
+        d = points[:, None] - self.placed[None]  # (K, M, 2)
+        ok &= ~np.any(np.sqrt(np.sum(d * d, axis=-1)) < self.spacing, axis=1)
         if self.disc is not None:
             ok &= np.linalg.norm(points - self.disc[0], axis=1) >= self.disc[1]
         return ok
 
     def add(self, point: np.ndarray) -> None:
-        self.points = np.concatenate([self.points, point[None]])
+        self.placed = np.concatenate([self.placed, point[None]])
 
 
 _PER_AGENT = ("cluster", "types", "desired_speeds", "radii", "positions", "velocities", "valid", "groups", "leg",
