@@ -137,7 +137,9 @@ CASES = [
     pytest.param(lambda tmp: checkpoint(tmp, flip_bytes), ["model.safetensors", "sha256"], id="checkpoint-flipped-bytes"),
     # PEDSIM scenario files
     pytest.param(scenario(WALLS + "\n<obstacle x1='0' y1='0'"), ["bad.xml", "malformed XML"], id="xml-malformed"),
-    pytest.param(scenario(WALLS + '\n<teleporter x="1" y="1"/>'), ["bad.xml", "teleporter"], id="xml-unknown-element"),
+    # (an unknown element is a warning, as pedsim_ros ignores it; a known one in the wrong place is an error)
+    pytest.param(scenario(WALLS + '\n<addwaypoint id="a"/>'), ["bad.xml", "addwaypoint", "not allowed"],
+                 id="xml-misplaced-element"),
     pytest.param(scenario(WALLS + '\n<obstacle x1="0" y1="3" x2="8"/>'), ["bad.xml", "obstacle", "y2"],
                  id="xml-missing-attribute"),
     pytest.param(scenario(WALLS + '\n<obstacle x1="0" y1="3" x2="eight" y2="3"/>'), ["bad.xml", "x2", "eight"],
