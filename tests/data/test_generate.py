@@ -250,3 +250,55 @@ def test_ray_tasks_give_the_same_samples(tmp_path, ray_local):
     for x, y in zip(a, b):
         for k in x:
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+def test_manifest_records_every_episode_and_old_manifests_resume(tmp_path, monkeypatch):
+    monkeypatch.setattr(gen, "run_episode", _fake_episode)
+    cfg = GenerateConfig(seed=1, executors=("expert",), episodes_per_shard=3)
+    generate(tmp_path, 4, cfg, workers=0, progress=False)
+    store = ShardStore(tmp_path)
+    episodes = store.meta["episodes"]
+    assert [e["index"] for e in episodes] == list(range(store.meta["next_item"]))
+    assert all(e["outcome"] == "success" and e["executor"] == "expert" for e in episodes)
+    assert [e["samples"] for e in episodes] == [i % 4 for i in range(len(episodes))]
+    assert [e["seed"] for e in episodes] == [work_item(cfg, i).seed for i in range(len(episodes))]
+    # a dataset made before `expert_future` existed was made with its default: it resumes, other values do not
+    for field in gen.ADDED_FIELDS:
+        del store.meta["config"][field]
+    store.save_manifest()
+    generate(tmp_path, 8, cfg, workers=0, progress=False)
+    with pytest.raises(ConfigError, match="expert_future"):
+        generate(tmp_path, 12, GenerateConfig(seed=1, executors=("expert",), episodes_per_shard=3, expert_future=2.0),
+                 workers=0, progress=False)
+
+
+def test_paper_families_are_the_benchmark_worlds_at_its_crowd_sizes():
+    cfg = GenerateConfig(worlds=gen.PAPER_FAMILIES, executors=("crowdfm",))
+    items = [work_item(cfg, i) for i in range(30)]
+    assert {it.family for it in items} == set(gen.PAPER_FAMILIES)
+    assert {it.agents for it in items if it.family != "lobby_35"} == {35, 45}
+    assert gen.DEFAULT_WORLDS == GenerateConfig().worlds and not set(gen.PAPER_FAMILIES) & set(gen.DEFAULT_WORLDS)
+
+
+@needs_sim
+def test_foresight_expert_labels_the_observation_the_student_sees(tmp_path, monkeypatch):
+    """With expert_future the expert plans on the foresight observation, and the saved one is the episode's own."""
+    seen = []
+    real = gen.CEMPlanner.expert_modes
+
+    def spy(self, obs, **kw):
+        seen.append(obs)
+        return real(self, obs, **kw)
+
+    monkeypatch.setattr(gen.CEMPlanner, "expert_modes", spy)
+    cfg = GenerateConfig(**{**TINY, "worlds": ("social_contexts",), "executors": ("expert",), "expert_future": 1.0})
+    generate(tmp_path, 1, cfg, workers=0, progress=False)
+    cols = ShardStore(tmp_path).load(ShardStore(tmp_path).shards[0])
+    assert len(seen) >= 2
+    first = seen[0]
+    saved, mask = cols["peds"][0], cols["peds_mask"][0]
+    assert mask.any() and np.array_equal(mask, first.peds_mask)
+    # the default tracker has no noise: the same people at the same places, but the expert saw their fitted
+    # future velocities and the student keeps the present ones
+    np.testing.assert_allclose(saved[mask, :2], first.peds[mask, :2], atol=1e-4)
+    assert np.abs(saved[mask, 2:] - first.peds[mask, 2:]).max() > 1e-3

@@ -10,7 +10,11 @@ saved. The executed action comes from the episode's executor:
 - ``expert``: the best expert mode, re-planned at every label step and followed in between (the plan is carried
   in the world frame, time-shifted and re-expressed in the current ego frame);
 - ``noisy``: the same with Ornstein-Uhlenbeck noise on (v, omega), so the data visits states off the expert's path;
-- any other registered planner (``dwa``, ``goal``): that planner drives, the expert only labels.
+- any other registered planner (``dwa``, ``goal``, ``crowdfm``): that planner drives, the expert only labels; with
+  ``crowdfm`` this is a DAgger round: the learned planner visits the states it really visits, the expert labels them.
+With ``expert_future`` > 0 the expert plans against the crowd's actual next seconds (``sim/foresight.py``: the
+crowd rolled forward on a copy, each pedestrian given the constant velocity that best fits its real path) instead
+of the tracker's present velocities; the saved observation is still the one the student sees.
 The episode ends on an outcome (success, collision, timeout) or after `max_steps` control steps.
 
 Shards: consecutive blocks of `episodes_per_shard` items, written in item order (workers run items in parallel;
@@ -38,6 +42,7 @@ from crowdfm.parallel import InProcessExecutor, PoolExecutor, RayExecutor
 from crowdfm.planning.base import Plan, available_planners, make_planner
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
 from crowdfm.planning.controller import Controller
+from crowdfm.sim.foresight import foresight_observation
 from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
@@ -55,8 +60,14 @@ FAMILIES: dict[str, tuple[str, tuple[int | None, ...]]] = {
     "lobby_25": ("eng_hall_25", (None,)),
     "cumberland": ("cumberland", (5, 10, 15, 20, 30, 40, 55)),
     "freiburg": ("freiburg_25", (5, 10, 15, 20, 30, 40, 55)),
+    # the paper's benchmark worlds at its crowd sizes (not in the default mix: the shipped dataset predates them;
+    # episode seeds >= 10**6 never meet the benchmark's seeds)
+    "cumberland_35": ("cumberland_35", (35, 45)),
+    "lobby_35": ("lobby_35", (None,)),
+    "freiburg_35": ("freiburg_35", (35, 45)),
 }
-DEFAULT_WORLDS = tuple(FAMILIES)
+DEFAULT_WORLDS = ("barn", "procedural", "social_contexts", "lobby_5", "lobby_15", "lobby_25", "cumberland", "freiburg")
+PAPER_FAMILIES = ("cumberland_35", "lobby_35", "freiburg_35")
 BARN_WORLDS = 300
 """number of BARN layouts (barn_cylinder_grids.npz)"""
 
@@ -89,6 +100,9 @@ class GenerateConfig:
     """stationary std of the noise on omega, rad/s"""
     noise_time: float = 1.0
     """correlation time of the noise, s"""
+    expert_future: float = 0.0
+    """seconds of the crowd's actual future the labelling expert plans against (sim/foresight.py); 0: the present
+    only, like the student"""
 
     def __post_init__(self):
         if not self.worlds:
@@ -110,13 +124,17 @@ class GenerateConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"GenerateConfig.{name} must be positive, got {v!r}")
-        for name in ("noise_v", "noise_omega"):
+        for name in ("noise_v", "noise_omega", "expert_future"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"GenerateConfig.{name} must be >= 0, got {v!r}")
 
     def as_json(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+ADDED_FIELDS = {"expert_future": 0.0}
+"""GenerateConfig fields added after datasets were made: a manifest without one was made with this value"""
 
 
 @dataclass(frozen=True)
@@ -281,7 +299,8 @@ def run_episode(config: GenerateConfig, item: WorkItem) -> EpisodeResult:
     samples, unlabelled, outcome, step = [], 0, "max_steps", 0
     for step in range(config.max_steps):
         if step % config.label_every == 0:
-            modes = expert.expert_modes(obs, max_modes=config.max_modes, min_distance=config.mode_distance)
+            seen = obs if config.expert_future == 0 else foresight_observation(world, obs, config.expert_future)
+            modes = expert.expert_modes(seen, max_modes=config.max_modes, min_distance=config.mode_distance)
             coeffs, costs, residuals = (np.asarray(m, np.float64) for m in modes)  # (K, 2, n+1), (K,), (K,)
             if len(coeffs):
                 samples.append(ExpertSample(obs, coeffs, costs, residuals, item.world, item.seed, step, item.executor))
@@ -299,11 +318,21 @@ def run_episode(config: GenerateConfig, item: WorkItem) -> EpisodeResult:
     return EpisodeResult(item.index, samples, step + 1, outcome, unlabelled)
 
 
+def episode_record(config: GenerateConfig, result: EpisodeResult) -> dict:
+    """What the manifest keeps of one episode (meta["episodes"]): the item, its outcome, steps and samples."""
+    item = work_item(config, result.index)
+    return {"index": result.index, "family": item.family, "agents": item.agents, "seed": item.seed,
+            "executor": item.executor, "outcome": result.outcome, "steps": result.steps,
+            "samples": len(result.samples), "unlabelled": result.unlabelled}
+
+
 # ------------------------------------------------------------------------------------------------ the job
 def _open_store(out: Path, config: GenerateConfig) -> ShardStore:
     """The dataset folder, new or resumed; a resumed one must have been made with the same configuration."""
     store = ShardStore(out, schema=make_schema(max_modes=config.max_modes))
     previous = store.meta.get("config")
+    if previous is not None:
+        previous = {**ADDED_FIELDS, **previous}
     if previous is None:
         store.meta.update(config=config.as_json(), next_item=0, runs=[])
     elif previous != config.as_json():
@@ -364,6 +393,7 @@ def generate(out: str | Path, samples: int, config: GenerateConfig, workers: int
                 if not rows:
                     raise DataError(f"work items {first}..{store.meta['next_item'] - 1} gave no labelled state: "
                                     f"the expert found no collision-free trajectory anywhere (outcomes {dict(outcomes)})")
+                store.meta.setdefault("episodes", []).extend(episode_record(config, r) for r in buffer)
                 store.append(stack_samples(rows, config.max_modes), name=f"shard_{first // config.episodes_per_shard:05d}.h5")
                 steps += sum(r.steps for r in buffer)
                 buffer = []
@@ -399,6 +429,8 @@ def generate_data(
     label_every: int = 5,
     max_steps: int = 300,
     expert_preset: str = "fast",
+    executors: tuple[str, ...] = ("expert", "noisy", "dwa", "goal"),
+    expert_future: float = 0.0,
     torch_threads: int = DEFAULT_TORCH_THREADS,
     ray: str | None = None,
 ) -> int:
@@ -409,18 +441,24 @@ def generate_data(
         samples: stop once the dataset holds at least this many samples.
         workers: worker processes (0: run in this process).
         seed: global seed; the same seed gives the same samples, however the job is interrupted and resumed.
-        worlds: world families to cycle over (barn, procedural, social_contexts, lobby_5, lobby_15, lobby_25,
-            cumberland, freiburg).
+        worlds: world families to cycle over: the default mix (barn, procedural, social_contexts, lobby_5,
+            lobby_15, lobby_25, cumberland, freiburg) and the paper's benchmark worlds at its crowd sizes
+            (cumberland_35, lobby_35, freiburg_35).
         episodes_per_shard: episodes per shard (a killed job loses at most one shard of work).
         label_every: control steps between labelled states.
         max_steps: control steps per episode at most.
         expert_preset: the cem expert's preset.
+        executors: who drives, drawn per episode: expert, noisy (expert + noise) or a registered planner (crowdfm:
+            a DAgger round, the learned planner drives and the expert labels what it visits).
+        expert_future: seconds of the crowd's actual future the labelling expert plans against (the crowd rolled
+            forward on a copy; 0: the present only, like the student).
         torch_threads: torch threads of each process that plans (this one with --workers 0, else each worker).
         ray: run the episodes as Ray tasks: "local" (a Ray instance here, --workers CPUs) or a Ray cluster
             address (its nodes need crowdfm installed); the shards are written here. Needs 'crowdfm[ray]'.
     """
     config = GenerateConfig(seed=seed, worlds=tuple(worlds), episodes_per_shard=episodes_per_shard,
-                            label_every=label_every, max_steps=max_steps, expert_preset=expert_preset)
+                            label_every=label_every, max_steps=max_steps, expert_preset=expert_preset,
+                            executors=tuple(executors), expert_future=float(expert_future))
     run = generate(out, samples, config, workers=workers, torch_threads=torch_threads, ray=ray)
     print(f"{run['samples']} new samples in {run['seconds']:.1f} s: {run['samples_per_second']:.1f} samples/s "
           f"with {workers} workers; {run['total_samples']} in {out}; outcomes {run['outcomes']}")
