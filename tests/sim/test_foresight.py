@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from crowdfm.errors import ConfigError
-from crowdfm.sim.foresight import foresight_observation, future_velocities
+from crowdfm.sim.foresight import STEP_DT, foresight_observation, future_velocities
 from crowdfm.sim.scenario import load_scenario
 from crowdfm.sim.world import World
 
@@ -24,7 +24,7 @@ def warm_world():
 def _rollout_positions(world, horizon, sample_dt):
     """Reference: step a copy of the crowd by hand, robot held at constant velocity; positions at the sample times."""
     crowd = copy.deepcopy(world.crowd)
-    dt = world.config.dt
+    dt = max(world.config.dt, min(STEP_DT, sample_dt))
     p, v = world.robot.position.copy(), world.robot.velocity_world.copy()
     times, positions, valid = [], [], crowd.valid.copy()
     for k in range(1, int(round(horizon / dt)) + 1):
@@ -64,9 +64,9 @@ def test_the_live_world_is_untouched(warm_world):
 
 def test_short_foresight_is_the_present_velocity(warm_world):
     """Over one step the fitted velocity is the present one up to one step of acceleration."""
-    fitted = future_velocities(warm_world, warm_world.config.dt, warm_world.config.dt)
+    fitted = future_velocities(warm_world, STEP_DT, STEP_DT)
     valid = warm_world.crowd.valid
-    assert np.abs(fitted[valid] - warm_world.crowd.velocities[valid]).max() < 10.0 * warm_world.config.dt
+    assert np.abs(fitted[valid] - warm_world.crowd.velocities[valid]).max() < 10.0 * STEP_DT
 
 
 def test_foresight_observation_keeps_everything_but_the_tracks(warm_world):

@@ -26,6 +26,11 @@ from crowdfm.observation import Observation
 from crowdfm.sim.perception import TrackerConfig, track_pedestrians
 
 
+STEP_DT = 0.05
+"""s: the rollout's crowd step (the world steps at 0.025 s; twice that halves the cost of the prediction, and the
+social force is smooth at this step)"""
+
+
 def _check_horizon(horizon: float, sample_dt: float) -> None:
     for name, v in (("horizon", horizon), ("sample_dt", sample_dt)):
         if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -38,7 +43,7 @@ def future_velocities(world, horizon: float, sample_dt: float = 0.25) -> np.ndar
     The robot is held at its present position and velocity in the rollout (its own future is what is planned)."""
     _check_horizon(horizon, sample_dt)
     crowd = copy.deepcopy(world.crowd)
-    dt = world.config.dt
+    dt = max(world.config.dt, min(STEP_DT, sample_dt))
     p0 = crowd.positions.copy()  # (P, 2)
     present = crowd.velocities.copy()
     valid = crowd.valid.copy()
