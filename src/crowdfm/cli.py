@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect-data": ("crowdfm.data.inspect:inspect_data", "summarise an expert dataset and plot samples"),
     "train-flow": ("crowdfm.train.flow:train_flow", "train the flow model on an expert dataset"),
     "eval-flow": ("crowdfm.eval.flow_quality:eval_flow", "flow model quality on the validation split"),
+    "train-crowdsurfer": ("crowdfm.train.crowdsurfer:train_crowdsurfer", "train the CrowdSurfer baseline (VQ-VAE, then its prior)"),
+    "eval-crowdsurfer": ("crowdfm.eval.crowdsurfer_quality:eval_crowdsurfer", "CrowdSurfer model quality on the validation split"),
     "train-scorer": ("crowdfm.train.scorer:train_scorer", "train the learned scorer on human trajectories"),
     "hlp": ("crowdfm.eval.hlp:hlp", "human-likeness (HLP) of selectors on human trajectories"),
     "ros-node": ("crowdfm.ros.node:ros_node", "a planner as a ROS 1 node: scan, odom, people, goal in; cmd_vel out"),

@@ -115,9 +115,15 @@ def build_planner(name: str, overrides: dict) -> Planner:
     """make_planner(name, ...) with `overrides`: a key the planner's constructor takes goes to it as is
     (config="fast"); any other key is a field of the planner's `config` dataclass, dotted for nested ones
     (steer.turn_time=0.3), replaced before the planner is built again. Every value is checked against the
-    constructor parameter's or the field's type annotation first (`check_type`): ConfigError naming the key."""
-    planner = make_planner(name)
+    constructor parameter's or the field's type annotation first (`check_type`): ConfigError naming the key.
+    A factory with a `default_config` attribute (a callable giving its default config) is not built with its
+    defaults first: only fields are overridden, so a planner whose default weights are absent can still be built
+    from a checkpoint field (crowdsurfer's checkpoint=DIR)."""
     factory = planner_factory(name)  # the class, or the function make_planner calls (crowdfm's variants)
+    default_config = getattr(factory, "default_config", None)
+    if default_config is not None:
+        return make_planner(name, config=_replace_fields(default_config(), overrides)) if overrides else make_planner(name)
+    planner = make_planner(name)
     takes = {k for k, p in inspect.signature(factory).parameters.items()
              if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
     direct = {k: v for k, v in overrides.items() if k in takes}

@@ -69,6 +69,7 @@ _LAZY: dict[str, str] = {
     "cfm-noguide": "crowdfm.planning.crowdfm_planner",
     "crowdfm": "crowdfm.planning.crowdfm_planner",
     "crowdfm-cost": "crowdfm.planning.crowdfm_planner",
+    "crowdsurfer": "crowdfm.planning.crowdsurfer_planner",
 }
 
 

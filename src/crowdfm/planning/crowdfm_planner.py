@@ -173,9 +173,7 @@ class CrowdFMPlanner:
 
         t0 = time.perf_counter()
         if cfg.project:
-            near = cfg.safety.obstacles(obs, cfg.projection.num_static, cfg.projection.num_dynamic)
-            xi, residual, _ = self.projection.project(xi, initial_state(obs), near.states, near.mask,
-                                                      cfg.safety.distance(near, "projection", cfg.robot))
+            xi, residual = project_candidates(self.projection, xi, obs, cfg.safety)
         else:
             residual = torch.zeros(len(xi))
         timings["projection"] = _ms(t0)
@@ -194,25 +192,48 @@ class CrowdFMPlanner:
             rank = -self.scorer(inputs, xi[None], None)[0]  # (K,) minus the logits
         else:
             rank = self.cost.score(xi, residual, scene)  # (K,) J
-        choice = self.cost.select(xi, rank, scene)
-        timings["selection"] = _ms(t0)
-        timings["total"] = _ms(t_total)
-        coeffs, best = choice.candidates.numpy(), choice.index
-        safe, clearance_now = plan_safety(coeffs[best], obs, self.config.safety, self.config.robot)
-        costs = np.concatenate([rank.numpy(), np.full(len(coeffs) - len(rank), np.inf, np.float32)])
-        return Plan(
-            coeffs=coeffs[best],
-            waypoints=DEFAULT_BASIS.positions(coeffs[best]).astype(np.float32),
-            safe=safe,
-            evasive=choice.tier == "evade",
-            candidates=coeffs,
-            costs=costs,
-            chosen=best,
-            timings=timings,
-            info={"residual": float(residual[best]) if best < len(residual) else 0.0,
-                  "clearance": float(choice.clearance[best]), "clearance_safe_horizon": clearance_now,
-                  "num_collision_free": int(choice.free.sum()), "tier": choice.tier},
-        )
+        return choose_plan(obs, xi, residual, rank, scene, self.cost, timings, t0, t_total)
+
+
+def project_candidates(projection: Projection, xi: torch.Tensor, obs: Observation,
+                       safety: SafetyModel) -> tuple[torch.Tensor, torch.Tensor]:
+    """The PRIEST projection of candidates xi (K, 2, n+1) (ego frame) on a sanitized observation: the nearest
+    `num_static` points and `num_dynamic` pedestrians of the projection's config at the safety model's projection
+    distances, the initial state pinned -> (projected (K, 2, n+1), residual (K,))."""
+    cfg = projection.config
+    near = safety.obstacles(obs, cfg.num_static, cfg.num_dynamic)
+    xi, residual, _ = projection.project(xi, initial_state(obs), near.states, near.mask,
+                                         safety.distance(near, "projection", projection.robot))
+    return xi, residual
+
+
+def choose_plan(obs: Observation, xi: torch.Tensor, residual: torch.Tensor, rank: torch.Tensor, scene, cost: CostFunction,
+                timings: dict, t_selection: float, t_total: float, command_of=None) -> Plan:
+    """The Plan of a candidate set: `cost.select` (the safety model's tiers over `rank`, lower is better), the one
+    `Plan.safe` definition (`plan_safety`), candidates, costs and info. xi (K, 2, n+1) and residual (K,) as the
+    projection left them; t_selection / t_total: perf_counter() at the start of the selection / of the cycle (for
+    `timings`, whose "total" ends with the selection); `command_of`: None, or a callable coeffs (2, n+1) ->
+    (v, omega) that makes the Plan's command from the chosen trajectory."""
+    choice = cost.select(xi, rank, scene)
+    timings["selection"] = _ms(t_selection)
+    timings["total"] = _ms(t_total)
+    coeffs, best = choice.candidates.numpy(), choice.index
+    safe, clearance_now = plan_safety(coeffs[best], obs, cost.safety, cost.robot)
+    costs = np.concatenate([rank.numpy(), np.full(len(coeffs) - len(rank), np.inf, np.float32)])
+    return Plan(
+        coeffs=coeffs[best],
+        waypoints=DEFAULT_BASIS.positions(coeffs[best]).astype(np.float32),
+        safe=safe,
+        evasive=choice.tier == "evade",
+        candidates=coeffs,
+        costs=costs,
+        chosen=best,
+        command=command_of(coeffs[best]) if command_of is not None else None,
+        timings=timings,
+        info={"residual": float(residual[best]) if best < len(residual) else 0.0,
+              "clearance": float(choice.clearance[best]), "clearance_safe_horizon": clearance_now,
+              "num_collision_free": int(choice.free.sum()), "tier": choice.tier},
+    )
 
 
 def _variant(name: str, **defaults):

@@ -66,3 +66,29 @@ def plot_scorer_history(history: dict, path: Path) -> None:
     axes[1].set(xlabel="step", ylabel="accuracy", title="val: top logit = closest candidate")
     axes[2].set(xlabel="step", ylabel="HLP (m)", title="val: human-likeness")
     _save(plt, fig, path)
+
+
+def plot_crowdsurfer_history(history: dict, path: Path) -> None:
+    """CrowdSurfer's two stages ({"vqvae": {"train": [...], "val": [{"step", "position_mse", "perplexity", ...}]},
+    "prior": {"train": [...], "val": [{"step", "nll"}]}}): VQ-VAE loss, codebook perplexity, prior loss; a PNG."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    vq, prior = history["vqvae"], history["prior"]
+    if vq["train"]:
+        _train_loss(axes[0], vq["train"])
+    if vq["val"]:
+        at = [v["step"] for v in vq["val"]]
+        axes[0].plot(at, [v["position_mse"] for v in vq["val"]], "o-", color="tab:orange", label="val")
+        axes[1].plot(at, [v["perplexity"] for v in vq["val"]], "o-", color="tab:orange")
+    if prior["train"]:
+        _train_loss(axes[2], prior["train"])
+    if prior["val"]:
+        axes[2].plot([v["step"] for v in prior["val"]], [v["nll"] for v in prior["val"]], "o-", color="tab:orange",
+                     label="val")
+    axes[0].set(xlabel="step", ylabel="position MSE (m^2)", yscale="log", title="VQ-VAE")
+    axes[1].set(xlabel="step", ylabel="perplexity", title="val: codebook usage")
+    axes[2].set(xlabel="step", ylabel="cross-entropy (nats / code)", title="prior")
+    for ax in (axes[0], axes[2]):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
+    _save(plt, fig, path)
