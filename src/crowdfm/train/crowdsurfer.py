@@ -40,7 +40,7 @@ from crowdfm.models.crowdsurfer.embedding import EmbeddingConfig
 from crowdfm.models.crowdsurfer.model import CrowdSurferModel, CrowdSurferModelConfig
 from crowdfm.models.crowdsurfer.pixelcnn import PriorConfig
 from crowdfm.models.crowdsurfer.vqvae import VQVAE, vq_loss
-from crowdfm.train.flow import EMA
+from crowdfm.train.flow import EMA, TrainResult
 from crowdfm.train.optim import OptimizerConfig, make_optimizer
 from crowdfm.train.plots import plot_crowdsurfer_history
 from crowdfm.trajectory import DEFAULT_BASIS, mean_waypoint_distance
@@ -224,9 +224,9 @@ def prior_nll(model: CrowdSurferModel, split: SplitArrays, codes: ModeCodes, sam
 
 # ---------------------------------------------------------------------------------------------- the loop
 def fit_crowdsurfer(train: SplitArrays, val: SplitArrays | None, out: str | os.PathLike,
-                    config: TrainCrowdSurferConfig, resume: bool = True, meta: dict | None = None) -> CrowdSurferModel:
+                    config: TrainCrowdSurferConfig, resume: bool = True, meta: dict | None = None) -> TrainResult:
     """Train both stages on `train`, validate on `val` (None: no validation), checkpoint into `out`; returns the
-    exported model (eval mode)."""
+    exported model (eval mode), the history and the folder."""
     out = Path(out)
     if len(train) == 0:
         raise DataError("the training split is empty")
@@ -328,4 +328,4 @@ def fit_crowdsurfer(train: SplitArrays, val: SplitArrays | None, out: str | os.P
             optimizer, schedule, ema = start_stage(stage)
         else:
             stage = "done"
-    return copy.deepcopy(exported()).eval()  # a finished run resumed: its files are already there
+    return TrainResult(copy.deepcopy(exported()).eval(), history, out)  # a finished run resumed: its files are there
