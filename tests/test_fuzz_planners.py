@@ -23,14 +23,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from crowdfm.errors import CrowdFMError
+from crowdfm.models.crowdsurfer.model import CrowdSurferModel
 from crowdfm.observation import NUM_PEDS, Observation
 from crowdfm.planning.base import Plan, available_planners, make_planner
 from crowdfm.planning.controller import Controller
+from crowdfm.planning.crowdsurfer_planner import SHIPPED_CROWDSURFER, CrowdSurferPlanner
 from crowdfm.trajectory import DEFAULT_BASIS
 
 PLANNERS = available_planners()
 FLOW = {"cfm", "cfm-noguide", "crowdfm", "crowdfm-cost"}
-SLOW = FLOW | {"cem"}  # ~40 ms (flow) to ~100 ms (cem) a plan on an idle core, several times that on a loaded one
+SLOW = FLOW | {"cem", "crowdsurfer"}  # ~40 ms (flow) to ~100 ms (cem, crowdsurfer) a plan on an idle core, several
+# times that on a loaded one
 SCALE = float(os.environ.get("CROWDFM_FUZZ_SCALE", "1"))
 """CROWDFM_FUZZ_SCALE=20 runs 20 times as many examples (a deeper search by hand; the suite runs 1)"""
 EXAMPLES = {name: max(1, round(SCALE * (6 if name in SLOW else 40))) for name in PLANNERS}
@@ -42,9 +45,15 @@ CONTROLLER = Controller()
 
 
 def planner(name: str):
-    """The planner `name`, built once per test session."""
+    """The planner `name`, built once per test session. crowdsurfer without shipped weights runs an untrained model
+    of the default size, seeded (the fuzz checks the pipeline's robustness, not its quality)."""
     if name not in _CACHE:
-        _CACHE[name] = make_planner(name)
+        if name == "crowdsurfer" and not (SHIPPED_CROWDSURFER / "model.safetensors").exists():
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                _CACHE[name] = CrowdSurferPlanner(model=CrowdSurferModel())
+        else:
+            _CACHE[name] = make_planner(name)
     return _CACHE[name]
 
 

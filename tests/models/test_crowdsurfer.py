@@ -8,6 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from tiny_configs import TINY_CROWDSURFER
 
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.models.crowdsurfer.checkpoint import load_crowdsurfer, save_crowdsurfer
@@ -26,8 +27,6 @@ from crowdfm.models.crowdsurfer.pixelcnn import MaskedConv1d, PixelCNNPrior, Pri
 from crowdfm.models.crowdsurfer.vqvae import VQVAE, VQVAEConfig, vq_loss
 from crowdfm.train.crowdsurfer import perplexity
 from crowdfm.trajectory import DEFAULT_BASIS
-
-from tiny_configs import TINY_CROWDSURFER
 
 
 def _model(config=TINY_CROWDSURFER, seed=0) -> CrowdSurferModel:
@@ -166,7 +165,7 @@ def test_vq_loss_is_the_position_mse_plus_the_weighted_vq_term():
     xi = torch.randn(4, 2, 11)
     out = vq(xi)
     loss, parts = vq_loss(vq, out, xi)
-    pos = lambda c: np.einsum("kn,bdn->bdk", DEFAULT_BASIS.P, c.detach().double().numpy())  # noqa: E731
+    pos = lambda c: np.einsum("kn,bdn->bdk", DEFAULT_BASIS.P, c.detach().double().numpy())
     mse = np.mean((pos(out.reconstruction) - pos(xi - xi[..., :1])) ** 2)
     z, e = out.latents.detach().double().numpy(), out.quantized.detach().double().numpy()
     vq_term = np.mean((e - z) ** 2) * (1 + 0.2)

@@ -6,12 +6,17 @@ import json
 import numpy as np
 import pytest
 import torch
+from tiny_configs import TINY_CROWDSURFER
 
 from crowdfm.cli import main
 from crowdfm.data.history import from_items
 from crowdfm.data.store import ShardStore, make_schema, stack_samples, synthetic_sample
 from crowdfm.errors import CheckpointError, ConfigError
-from crowdfm.models.crowdsurfer.checkpoint import load_crowdsurfer, load_crowdsurfer_meta, save_crowdsurfer
+from crowdfm.models.crowdsurfer.checkpoint import (
+    load_crowdsurfer,
+    load_crowdsurfer_meta,
+    save_crowdsurfer,
+)
 from crowdfm.models.crowdsurfer.inputs import HistoryConfig
 from crowdfm.models.crowdsurfer.model import CrowdSurferModelConfig
 from crowdfm.models.crowdsurfer.pixelcnn import PriorConfig
@@ -19,8 +24,6 @@ from crowdfm.train import crowdsurfer as train_module
 from crowdfm.train.crowdsurfer import TrainCrowdSurferConfig, fit_crowdsurfer
 from crowdfm.train.optim import OptimizerConfig
 from crowdfm.trajectory import DEFAULT_BASIS
-
-from tiny_configs import TINY_CROWDSURFER
 
 LEFT = DEFAULT_BASIS.straight_line((0, 0), (0.0, 0.8))
 RIGHT = DEFAULT_BASIS.straight_line((0, 0), (0.0, -0.8))
@@ -45,8 +48,9 @@ def _split(n: int, seed: int = 0):
 
 
 def _config(**kw) -> TrainCrowdSurferConfig:
-    base = dict(vqvae_steps=30, prior_steps=30, batch_size=16, optim=OptimizerConfig(lr=3e-3, warmup=5), ema=True,
-                ema_decay=0.9, val_every=10, val_samples=8, ckpt_every=10, progress=False, model=TINY_CROWDSURFER)
+    base = {"vqvae_steps": 30, "prior_steps": 30, "batch_size": 16, "optim": OptimizerConfig(lr=3e-3, warmup=5),
+            "ema": True, "ema_decay": 0.9, "val_every": 10, "val_samples": 8, "ckpt_every": 10, "progress": False,
+            "model": TINY_CROWDSURFER}
     return TrainCrowdSurferConfig(**{**base, **kw})
 
 

@@ -14,7 +14,7 @@ its own reports (`crowdfm.models.crowdsurfer.inputs.TrackHistory`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -23,7 +23,14 @@ from tqdm import tqdm
 from crowdfm.data.dataset import ExpertDataset
 from crowdfm.data.store import OBSERVATION_FIELDS
 from crowdfm.errors import DataError
-from crowdfm.models.crowdsurfer.inputs import HistoryConfig, OccupancyConfig, nearest_tracks, network_inputs
+from crowdfm.models.crowdsurfer.inputs import (
+    HistoryConfig,
+    OccupancyConfig,
+    nearest_tracks,
+    network_inputs,
+)
+
+DEFAULT_OCCUPANCY = OccupancyConfig()
 
 
 def history_index(world: np.ndarray, seed: np.ndarray, step: np.ndarray, lags: tuple[int, ...]) -> np.ndarray:
@@ -49,7 +56,7 @@ class SplitArrays:
     history: np.ndarray
     """(S, T) the sample index of each report of the window (`history_index`), -1 where there is none"""
     history_config: HistoryConfig
-    occupancy_config: OccupancyConfig = OccupancyConfig()
+    occupancy_config: OccupancyConfig = field(default_factory=OccupancyConfig)
 
     def __post_init__(self):
         k, obs = self.history_config.num_peds, self.observation
@@ -91,7 +98,7 @@ class SplitArrays:
 
 
 def from_items(items: list[dict], provenance: list[tuple[str, int, int]], history: HistoryConfig,
-               occupancy: OccupancyConfig = OccupancyConfig()) -> SplitArrays:
+               occupancy: OccupancyConfig = DEFAULT_OCCUPANCY) -> SplitArrays:
     """SplitArrays from dataset items (dicts with the Observation fields, expert_coeffs, expert_mask) and their
     provenance (world, episode seed, step)."""
     if not items:
@@ -99,7 +106,7 @@ def from_items(items: list[dict], provenance: list[tuple[str, int, int]], histor
     empty = [i for i, it in enumerate(items) if not np.asarray(it["expert_mask"]).any()]
     if empty:
         raise DataError(f"sample {empty[0]} has no valid expert mode (expert_mask all False)")
-    stack = lambda key, dtype=None: np.stack([np.asarray(it[key], dtype) for it in items])  # noqa: E731
+    stack = lambda key, dtype=None: np.stack([np.asarray(it[key], dtype) for it in items])
     world, seed, step = (np.array([p[k] for p in provenance]) for k in range(3))
     return SplitArrays(
         observation={key: stack(key) for key in OBSERVATION_FIELDS},
@@ -113,7 +120,7 @@ def label_every(dataset: ExpertDataset) -> int | None:
     return int(value) if value is not None else None
 
 
-def load_split(data: str, split: str, history: HistoryConfig, occupancy: OccupancyConfig = OccupancyConfig(),
+def load_split(data: str, split: str, history: HistoryConfig, occupancy: OccupancyConfig = DEFAULT_OCCUPANCY,
                val_fraction: float = 0.1, seed: int = 0, progress: bool = False) -> SplitArrays:
     """One split of the expert dataset folder `data` in memory (the split of `ExpertDataset`)."""
     dataset = ExpertDataset(data, split=split, val_fraction=val_fraction, seed=seed)

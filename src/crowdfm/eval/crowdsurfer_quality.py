@@ -34,7 +34,11 @@ from crowdfm.eval.flow_quality import METRICS, _sample_seed, candidate_metrics
 from crowdfm.io import atomic_write
 from crowdfm.observation import Observation
 from crowdfm.planning.crowdfm_planner import project_candidates
-from crowdfm.planning.crowdsurfer_planner import SHIPPED_CROWDSURFER, CrowdSurferConfig, CrowdSurferPlanner
+from crowdfm.planning.crowdsurfer_planner import (
+    SHIPPED_CROWDSURFER,
+    CrowdSurferConfig,
+    CrowdSurferPlanner,
+)
 from crowdfm.train.crowdsurfer import ModeCodes, encode_modes, prior_nll, vqvae_metrics
 
 
@@ -103,15 +107,14 @@ def eval_crowdsurfer(
         obs = Observation.from_dict({k: split.observation[k][index] for k in OBSERVATION_FIELDS}).sanitized()
         experts = torch.as_tensor(split.coeffs[index][split.coeffs_mask[index]])  # (M, 2, n+1)
         scene = cost.scene(obs)
-        score = lambda c: candidate_metrics(c, experts, cost, scene, mode_radius)  # noqa: E731
         inputs = split.inputs([index])
         for label, planner in zip(labels, planners):
             generator = torch.Generator().manual_seed(_sample_seed(seed, int(index)))
             raw = planner.model.sample(inputs, num_candidates, generator)[0]  # (K, 2, n+1)
             projected, _ = project_candidates(planner.projection, raw, obs, planner.config.safety)
-            per_sample[f"{label}: prior"].append(score(raw))
-            per_sample[f"{label}: prior + projection"].append(score(projected))
-        per_sample["expert (data)"].append(score(experts))
+            for stage, coeffs in (("prior", raw), ("prior + projection", projected)):
+                per_sample[f"{label}: {stage}"].append(candidate_metrics(coeffs, experts, cost, scene, mode_radius))
+        per_sample["expert (data)"].append(candidate_metrics(experts, experts, cost, scene, mode_radius))
 
     summary = {row: {m: float(np.mean([s[m] for s in values])) for m in METRICS} for row, values in per_sample.items()}
     result = {
@@ -131,8 +134,8 @@ def eval_crowdsurfer(
 
 def format_tables(result: dict) -> str:
     """The model table and the candidate table as text."""
-    lines = [f"CrowdSurfer on the validation split of {result['data']} ({result['split_size']} samples, "
-             f"{result['modes']} expert modes)",
+    lines = [(f"CrowdSurfer on the validation split of {result['data']} ({result['split_size']} samples, "
+              f"{result['modes']} expert modes)"),
              f"{'checkpoint':<40} {'pos. MSE m2':>11} {'recon. m':>8} {'perplexity':>10} {'codes':>5} {'prior nats':>10}"]
     lines.append("-" * len(lines[-1]))
     for label, m in result["models"].items():

@@ -34,7 +34,11 @@ from crowdfm.models.crowdsurfer.model import CrowdSurferModel
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, register_planner
-from crowdfm.planning.crowdfm_planner import MAX_SAMPLES, choose_plan, project_candidates
+from crowdfm.planning.crowdfm_planner import (
+    MAX_SAMPLES,
+    choose_plan,
+    project_candidates,
+)
 from crowdfm.planning.projection import Projection, ProjectionConfig
 from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel
 from crowdfm.robot import RobotSpec

@@ -34,7 +34,11 @@ from tqdm import tqdm
 from crowdfm.data.history import SplitArrays, load_split
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.io import atomic_write
-from crowdfm.models.checkpoint import check_config, load_training_state, save_training_state
+from crowdfm.models.checkpoint import (
+    check_config,
+    load_training_state,
+    save_training_state,
+)
 from crowdfm.models.crowdsurfer.checkpoint import load_crowdsurfer, save_crowdsurfer
 from crowdfm.models.crowdsurfer.embedding import EmbeddingConfig
 from crowdfm.models.crowdsurfer.model import CrowdSurferModel, CrowdSurferModelConfig
@@ -106,8 +110,8 @@ def train_crowdsurfer(
     factorised: bool = False,
     resume: bool = True,
     progress: bool = True,
-    prior: PriorConfig = PriorConfig(),
-    embedding: EmbeddingConfig = EmbeddingConfig(),
+    prior: PriorConfig = PriorConfig(),  # noqa: B008 (a frozen dataclass: tyro makes its fields options)
+    embedding: EmbeddingConfig = EmbeddingConfig(),  # noqa: B008
 ) -> int:
     """Train the CrowdSurfer baseline (VQ-VAE, then its PixelCNN prior) on an expert dataset; export to `out`.
 
@@ -296,7 +300,7 @@ def fit_crowdsurfer(train: SplitArrays, val: SplitArrays | None, out: str | os.P
             idx = rng.integers(0, len(train), config.batch_size)
             if stage == "vqvae":
                 xi = train.choose_modes(idx, rng)
-                loss, parts = vq_loss(model.vqvae, model.vqvae(xi), xi)
+                loss = vq_loss(model.vqvae, model.vqvae(xi), xi)[0]
             else:
                 loss = model.prior_nll(train.inputs(idx), codes.draw(idx, rng))
             optimizer.zero_grad(set_to_none=True)

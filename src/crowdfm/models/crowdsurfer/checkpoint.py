@@ -13,7 +13,15 @@ import os
 from pathlib import Path
 
 from crowdfm.errors import CheckpointError
-from crowdfm.models.checkpoint import CONFIG_FILE, HASH_KEY, build_config, check_config, load_weights, read_checkpoint_json, save_weights
+from crowdfm.models.checkpoint import (
+    CONFIG_FILE,
+    HASH_KEY,
+    build_config,
+    check_config,
+    load_weights,
+    read_checkpoint_json,
+    save_weights,
+)
 from crowdfm.models.crowdsurfer.model import CrowdSurferModel, CrowdSurferModelConfig
 
 FORMAT = "crowdfm.crowdsurfer/1"

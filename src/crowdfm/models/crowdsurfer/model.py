@@ -59,7 +59,7 @@ class CrowdSurferModelConfig:
                 else {f.name: getattr(getattr(self, name), f.name) for f in fields(cls)} for name, cls in _SECTIONS.items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CrowdSurferModelConfig":
+    def from_dict(cls, d: dict) -> CrowdSurferModelConfig:
         unknown = sorted(set(d) - set(_SECTIONS))
         if unknown:
             raise ConfigError(f"CrowdSurferModelConfig has unknown sections {unknown} (known: {sorted(_SECTIONS)})")

@@ -20,6 +20,7 @@ nothing between them (one linear map); here they are one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -65,7 +66,7 @@ class VQVAEConfig:
             raise ConfigError(f"VQVAEConfig.codebook_size must be >= 2, got {self.codebook_size}")
         for name in ("beta", "vq_weight"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"VQVAEConfig.{name} must be a finite number >= 0, got {v!r}")
 
     def to_dict(self) -> dict:
