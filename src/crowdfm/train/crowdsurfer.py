@@ -56,11 +56,11 @@ STAGES = ("vqvae", "prior")
 class TrainCrowdSurferConfig:
     """Optimisation settings of `fit_crowdsurfer`."""
 
-    vqvae_steps: int = 3000
+    vqvae_steps: int = 2000
     """optimisation steps of the VQ-VAE stage"""
-    prior_steps: int = 3000
+    prior_steps: int = 2000
     """optimisation steps of the prior stage"""
-    batch_size: int = 256
+    batch_size: int = 128
     """samples per step (drawn with replacement)"""
     optim: OptimizerConfig = field(default_factory=lambda: OptimizerConfig(lr=3e-4, warmup=200))
     """AdamW, warm-up and cosine decay per stage, gradient clipping (CrowdSurfer's learning rate 3e-4)"""
@@ -97,9 +97,9 @@ class TrainCrowdSurferConfig:
 def train_crowdsurfer(
     data: str,
     out: str,
-    vqvae_steps: int = 3000,
-    prior_steps: int = 3000,
-    batch_size: int = 256,
+    vqvae_steps: int = 2000,
+    prior_steps: int = 2000,
+    batch_size: int = 128,
     lr: float = 3e-4,
     warmup: int = 200,
     ema: bool = True,
@@ -114,6 +114,9 @@ def train_crowdsurfer(
     embedding: EmbeddingConfig = EmbeddingConfig(),  # noqa: B008
 ) -> int:
     """Train the CrowdSurfer baseline (VQ-VAE, then its PixelCNN prior) on an expert dataset; export to `out`.
+
+    The defaults are the shipped configuration, sized for ~30 min of one CPU core: a step of batch 128 costs about
+    0.25 s (VQ-VAE) and 0.45 s (prior) of CPU time.
 
     Args:
         data: expert dataset folder (its train and val splits).
