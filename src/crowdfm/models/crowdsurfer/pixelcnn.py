@@ -146,12 +146,16 @@ class PixelCNNPrior(nn.Module):
                 codes, logits = self._sample_autoregressive(cond, generator)
             else:
                 logits = self(cond.new_zeros(len(cond), self.length, dtype=torch.long), cond)  # (B * num, L, C)
-                probs = torch.softmax(logits.double(), -1).flatten(0, 1)
-                codes = torch.multinomial(probs, 1, generator=generator).view(len(cond), self.length)
+                codes = torch.argmax(logits.double() + self._gumbel(len(cond), generator), dim=-1)  # all at once
         finally:
             self.train(was_training)
         codes = codes.view(len(condition), num, self.length)
         return (codes, logits.view(len(condition), num, self.length, -1)) if return_logits else codes
+
+    def _gumbel(self, n: int, generator) -> torch.Tensor:
+        """(n, L, C) float64 standard Gumbel noise: argmax(logits + noise) is a draw from softmax(logits)."""
+        u = torch.rand(n, self.length, self.codebook_size, generator=generator, dtype=torch.float64)
+        return -torch.log(-torch.log(u.clamp(1e-300, 1.0 - 1e-16)))
 
     def _sample_autoregressive(self, cond: torch.Tensor, generator) -> tuple[torch.Tensor, torch.Tensor]:
         """Code by code: at step i every layer is evaluated at position i only, from its inputs at i-r..i-1
@@ -162,8 +166,7 @@ class PixelCNNPrior(nn.Module):
         (n, 64) arrays, where torch's per-operation overhead (~10 us) is several times numpy's and the whole
         planning cycle would wait on it. tanh(a) = 2 sigmoid(2 a) - 1 lets one sigmoid serve both gate halves."""
         n, r, c, length = len(cond), self.config.kernel // 2, self.config.channels, self.length
-        gumbel = -torch.log(-torch.log(torch.rand(n, length, self.codebook_size, generator=generator,
-                                                   dtype=torch.float64).clamp(1e-300, 1.0 - 1e-16))).numpy()
+        gumbel = self._gumbel(n, generator).numpy()
         double = np.r_[np.full(c, 2.0), np.ones(c)].astype(np.float32)  # (2C,): the tanh half's pre-activation x 2
         conds, weights, scales, shifts = [], [], [], []
         for layer in self.layers:
