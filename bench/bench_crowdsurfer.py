@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from timing import drive_cycles
 
 from crowdfm.models.crowdsurfer.checkpoint import load_crowdsurfer
 from crowdfm.models.crowdsurfer.model import CrowdSurferModel, CrowdSurferModelConfig
 from crowdfm.models.crowdsurfer.pixelcnn import PriorConfig
 from crowdfm.planning.crowdsurfer_planner import CrowdSurferPlanner
-from timing import drive_cycles
 
 STAGES = ("encode", "prior", "projection", "selection", "total")
 ROOT = Path(__file__).resolve().parent
