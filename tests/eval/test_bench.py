@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from crowdfm.errors import ConfigError, CrowdFMError, DataError
+from crowdfm.errors import CheckpointError, ConfigError, CrowdFMError, DataError
 from crowdfm.eval import bench as B
 from crowdfm.eval.stats import mcnemar_exact, wilson_interval
 from crowdfm.eval.trace import Trace
@@ -308,3 +308,20 @@ def test_ray_option_without_ray_installed_is_a_named_error(tmp_path, monkeypatch
         make_executor(2, ray="local")
     with pytest.raises(ConfigError, match="ray must be 'local' or a Ray cluster address"):
         B.bench(out=str(tmp_path / "r"), suite="smoke-one", ray=" ")
+
+
+def test_all_planners_skips_a_learned_one_without_weights_with_a_note(monkeypatch):
+    from crowdfm.planning import base
+
+    def no_weights(**kw):
+        raise CheckpointError("the package ships no weights for this one")
+
+    monkeypatch.setitem(base._REGISTRY, "needs-weights", no_weights)
+    (table,) = B.resolve({"episodes": 2, "planners": "all", "worlds": ["corridor"], "reference": "goal"}, "t")
+    labels = {c.label for c in table.cells}
+    assert "needs-weights" not in labels and {"goal", "dwa", "crowdfm"} <= labels
+    assert any(n.startswith("needs-weights: skipped: the package ships no weights") for n in table.notes)
+    # named explicitly it is kept (and its error comes when its episodes run): only "all" skips
+    (named,) = B.resolve({"episodes": 2, "planners": ["needs-weights"], "worlds": ["corridor"],
+                          "reference": "needs-weights"}, "t")
+    assert [c.label for c in named.cells] == ["needs-weights"]

@@ -158,6 +158,19 @@ def _frozen(value):
     return value
 
 
+def _missing_weights(name: str) -> str | None:
+    """Why planner `name` cannot be built with its defaults here (a learned planner whose weights are not shipped
+    or trained), or None when it can."""
+    from crowdfm.errors import CheckpointError
+    from crowdfm.planning.base import make_planner
+
+    try:
+        make_planner(name)
+    except CheckpointError as e:
+        return str(e)
+    return None
+
+
 def _label(planner: str, config: dict) -> str:
     if not config:
         return planner
@@ -237,11 +250,18 @@ def resolve(sweep: dict, where: str = "sweep", episodes: int | None = None, seed
             if c not in CROWD_MODELS:
                 raise ConfigError(f"{at}: crowd must be among {', '.join(CROWD_MODELS)}, got {c!r}")
         settings = _list(t.get("settings", [{}]), f"{at}: settings", dict)
+        notes: list[str] = []
         planners = t.get("planners")
-        if planners == "all":
-            planners = list(registered)
+        if planners == "all":  # every registered planner that can be built here (a learned one needs weights)
+            planners = []
+            for name in registered:
+                missing = _missing_weights(name)
+                if missing:
+                    notes.append(f"{name}: skipped: {missing}")
+                else:
+                    planners.append(name)
         entries = _list(planners, f"{at}: planners", (str, dict))
-        notes, rows = [], []
+        rows = []
         for entry in entries:
             if isinstance(entry, str):
                 entry = {"planner": entry}
