@@ -29,12 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from timing import drive_cycles
 
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, make_planner
-from timing import drive_cycles
-from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 
 PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-cost")
 STAGES = ("encode", "flow", "projection", "selection", "total")
@@ -67,9 +66,10 @@ def default_checkpoint() -> str:
     return str(shipped if (shipped / "model.safetensors").exists() else ROOT.parent / "runs" / "flow_dev")
 
 
-def run_planner(name: str, config: CrowdFMConfig, world_name: str, cycles: int, seed: int, warmup: int) -> dict:
-    """Drive `cycles` planning cycles with planner `name`; the medians of its stages and the runner's number."""
-    recorder = Recorder(make_planner(name, config=config))
+def run_planner(name: str, overrides: dict, world_name: str, cycles: int, seed: int, warmup: int) -> dict:
+    """Drive `cycles` planning cycles with planner `name` (its registered defaults with `overrides`, e.g.
+    checkpoint and num_samples); the medians of its stages and the runner's number."""
+    recorder = Recorder(make_planner(name, **overrides))
     plan_ms, outcomes = drive_cycles(recorder, world_name, cycles, seed)
     kept = recorder.timings[warmup:cycles]
     row = {f"{s}_ms": float(np.median([t[s] for t in kept])) for s in STAGES}
@@ -91,7 +91,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5, help="first cycles left out of the stage medians")
     args = parser.parse_args()
     checkpoint = args.checkpoint or default_checkpoint()
-    config = CrowdFMConfig(checkpoint=checkpoint, num_samples=args.candidates)
+    # Keyword overrides, not a CrowdFMConfig: a config passed to make_planner is used as it is, which would give
+    # every name the same pipeline (the registered names differ only in their defaults).
+    overrides = {"checkpoint": checkpoint, "num_samples": args.candidates}
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                "cpu_count": os.cpu_count(), "torch": torch.__version__, "load_average_1min": os.getloadavg()[0]}
     print(f"machine: {machine['platform']} | {machine['processor']} | {machine['cpu_count']} CPUs | "
@@ -107,7 +109,7 @@ def main() -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         for name in args.planners:
-            r = {"planner": name, "threads": threads, **run_planner(name, config, args.world, args.cycles, args.seed, args.warmup)}
+            r = {"planner": name, "threads": threads, **run_planner(name, overrides, args.world, args.cycles, args.seed, args.warmup)}
             r["total_over_first"] = r["total_ms"] / (rows[0] if rows else r)["total_ms"]
             same = [q for q in rows if q["planner"] == name and q["threads"] == args.threads[0]] or [r]
             r["total_over_first_threads"] = r["total_ms"] / same[0]["total_ms"]
