@@ -10,7 +10,19 @@ from hypothesis import strategies as st
 from torch import nn
 
 from crowdfm.errors import ConfigError
-from crowdfm.models.flow import Context, FlowModel, FlowModelConfig, cfm_loss, conditional_path, ot_permutation, sample
+from crowdfm.models.flow import (
+    SCHEDULES,
+    SOLVERS,
+    Context,
+    FlowModel,
+    FlowModelConfig,
+    cfm_loss,
+    conditional_path,
+    evaluations,
+    ot_permutation,
+    sample,
+    time_grid,
+)
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.normalizer import Normalizer
 from crowdfm.observation import Observation
@@ -172,3 +184,84 @@ def test_errors_name_the_argument():
         FlowModelConfig.from_dict({"unet": {"widht": 3}})
 
 
+
+
+# ---------------------------------------------------------------------------------------------- ODE solvers
+def test_time_grids_run_from_noise_to_data():
+    for schedule in SCHEDULES:
+        for steps in (1, 2, 5, 9):
+            grid = time_grid(steps, schedule)
+            assert len(grid) == steps + 1 and grid[0] == 0.0 and grid[-1] == 1.0
+            assert all(b > a for a, b in itertools.pairwise(grid))
+    assert time_grid(5) == [s * (1.0 / 5) for s in range(5)] + [1.0]  # the Euler sampler's own products
+    late, early = time_grid(4, "late"), time_grid(4, "early")
+    assert late[-1] - late[-2] < late[1] - late[0] and early[1] - early[0] < early[-1] - early[-2]
+    with pytest.raises(ConfigError, match="schedule must be one of"):
+        time_grid(3, "cosine")
+    with pytest.raises(ConfigError, match="steps"):
+        time_grid(0)
+
+
+def _zero_context():
+    return Context(torch.zeros(1, 1, 1, dtype=torch.float64), torch.zeros(1, 1, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_each_solver_calls_the_field_as_often_as_it_says(solver):
+    calls = []
+    model = FieldModel(lambda z, tau, ctx: calls.append(float(tau)) or torch.zeros_like(z))
+    sample(model, _zero_context(), 2, steps=3, generator=torch.Generator().manual_seed(0), solver=solver)
+    assert len(calls) == evaluations(solver, 3)
+    assert all(0.0 <= t <= 1.0 for t in calls)
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+@pytest.mark.parametrize("solver", ["midpoint", "heun"])
+def test_second_order_solvers_integrate_a_linear_field_exactly(solver, schedule):
+    """dz/dtau = tau: z(1) = z0 + 1/2 for midpoint and Heun on any grid (Euler gives (S-1)/(2S) on the uniform one)."""
+    model = FieldModel(lambda z, tau, ctx: torch.ones_like(z) * tau)
+    out = sample(model, _zero_context(), 2, steps=3, generator=torch.Generator().manual_seed(0), solver=solver,
+                 schedule=schedule)
+    z0 = torch.randn((2, 2, 11), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    torch.testing.assert_close(out[0], z0 + 0.5)
+
+
+@pytest.mark.parametrize("schedule", SCHEDULES)
+@pytest.mark.parametrize("solver,order", [("euler", 1), ("midpoint", 2), ("heun", 2), ("ab2", 2)])
+def test_solvers_converge_at_their_order(solver, order, schedule):
+    """dz/dtau = tau z cos(z) (nonlinear, time-dependent) against a 4000-step Heun reference: doubling the steps
+    divides the error by about 2^order."""
+    model = FieldModel(lambda z, tau, ctx: tau * z * torch.cos(z))
+
+    def run(steps, s=solver, g=schedule):
+        return sample(model, _zero_context(), 4, steps=steps, generator=torch.Generator().manual_seed(3), solver=s,
+                      schedule=g)
+
+    exact = run(4000, "heun", "uniform")
+    errors = [float((run(steps) - exact).abs().max()) for steps in (16, 32, 64)]
+    for coarse, fine in itertools.pairwise(errors):
+        assert 2 ** order * 0.7 < coarse / fine < 2 ** order * 1.4, errors
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_every_solver_subtracts_the_guidance_at_every_evaluation(solver):
+    """A zero field and a constant correction g: every solver gives z1 = z0 - g, and the guidance sees z at every
+    network evaluation."""
+    model = FieldModel(lambda z, tau, ctx: torch.zeros_like(z))
+    seen = []
+
+    def guidance(z, normalizer, k):
+        seen.append(z.shape)
+        return torch.full_like(z, 0.25)
+
+    out = sample(model, _zero_context(), 3, steps=4, generator=torch.Generator().manual_seed(2), guidance=guidance,
+                 solver=solver, schedule="late")
+    z0 = torch.randn((3, 2, 11), generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    torch.testing.assert_close(out[0], z0 - 0.25)
+    assert len(seen) == evaluations(solver, 4)
+
+
+def test_a_bad_solver_is_named():
+    model = FieldModel(lambda z, tau, ctx: torch.zeros_like(z))
+    with pytest.raises(ConfigError, match="solver must be one of"):
+        sample(model, _zero_context(), 1, generator=torch.Generator(), solver="rk45")

@@ -234,3 +234,32 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
     scene = p.cost.scene(obs.sanitized())
     score = p.cost.evasion(torch.as_tensor(plan.candidates), scene)
     assert plan.chosen == int(torch.argmax(score))
+
+
+def test_frozen_and_eager_u_net_plan_alike(checkpoint):
+    """`freeze` (the default) changes nothing but float rounding: same candidates, same choice."""
+    for name in ("cfm", "crowdfm-cost"):
+        frozen, eager = planner(name, checkpoint), planner(name, checkpoint, freeze=False)
+        assert frozen.velocity is not None and eager.velocity is None
+        for seed in range(3):
+            a, b = frozen.plan(crowded(seed)), eager.plan(crowded(seed))
+            np.testing.assert_allclose(a.candidates, b.candidates, atol=1e-4)
+            assert a.chosen == b.chosen
+
+
+@pytest.mark.parametrize("solver,schedule", [("heun", "uniform"), ("midpoint", "late"), ("ab2", "early")])
+def test_other_ode_solvers_plan_through_the_config(checkpoint, solver, schedule):
+    p = planner("crowdfm-cost", checkpoint, solver=solver, schedule=schedule, steps=2)
+    plan = p.plan(crowded())
+    assert_valid_plan(plan)
+    assert not np.allclose(plan.candidates, planner("crowdfm-cost", checkpoint, steps=2).plan(crowded()).candidates)
+
+
+@pytest.mark.parametrize("field,value,message", [("solver", "rk4", "solver must be one of"),
+                                                 ("schedule", "cosine", "schedule must be one of"),
+                                                 ("freeze", 1, "freeze must be True or False")])
+def test_bad_solver_settings_are_named(field, value, message):
+    from crowdfm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        CrowdFMConfig(**{field: value})

@@ -4,6 +4,7 @@
     loss = cfm_loss(model, batch, generator)                  # batch: inputs + "xi" (B, 2, 11) in metres
     context = model.encode(observation_batch([obs]))          # once per planning cycle
     coeffs = sample(model, context, 64, steps=5, generator=g, guidance=guidance)   # (B, 64, 2, 11) metres
+    coeffs = sample(model, context, 64, steps=2, solver="heun", ...)                  # another ODE solver
 
 `guidance` is any callable (z, normalizer, K) -> correction of the velocity in normalised space; the planner's
 collision guidance is `crowdfm.planning.guidance.CollisionGuidance` (the model knows nothing of obstacles).
@@ -144,6 +145,41 @@ def cfm_loss(model: FlowModel, batch: dict[str, torch.Tensor], generator: torch.
 
 
 # ---------------------------------------------------------------------------------------------- sampling
+SOLVERS = ("euler", "midpoint", "heun", "ab2")
+"""ODE solvers of `sample`: Euler (1 network evaluation a step, the trained default), explicit midpoint and Heun
+(2nd order, 2 evaluations a step), two-step Adams-Bashforth (2nd order from the second step on, 1 evaluation a
+step: it reuses the previous step's velocity; its first step is Euler)"""
+SCHEDULES = ("uniform", "late", "early")
+"""time grids over [0, 1] of `sample`: "uniform" tau_i = i / S; "late" tau_i = 1 - (1 - i / S)^2 (short steps near
+the data end tau = 1); "early" tau_i = (i / S)^2 (short steps near the noise end)"""
+
+VelocityField = Callable[[torch.Tensor, float, Context], torch.Tensor]
+"""the vector field (xi_tau (B * K, 2, n+1) normalised, tau, context) -> v; `FlowModel.velocity` or a frozen copy
+of it (`crowdfm.models.frozen.FrozenField`)"""
+
+
+def time_grid(steps: int, schedule: str = "uniform") -> list[float]:
+    """The S + 1 times 0 = tau_0 < ... < tau_S = 1 of `schedule` (see SCHEDULES). "uniform" is i * (1 / S), the
+    products the Euler sampler has always used (so its samples stay bit for bit the same)."""
+    if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+    if schedule not in SCHEDULES:
+        raise ConfigError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    u = [i * (1.0 / steps) for i in range(steps)] + [1.0]
+    if schedule == "late":
+        return [1.0 - (1.0 - x) ** 2 for x in u]
+    if schedule == "early":
+        return [x * x for x in u]
+    return u
+
+
+def evaluations(solver: str, steps: int) -> int:
+    """Network evaluations of one `sample` call: the cost of a solver and step count."""
+    if solver not in SOLVERS:
+        raise ConfigError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    return 2 * steps if solver in ("midpoint", "heun") else steps
+
+
 @torch.no_grad()
 def sample(
     model: FlowModel,
@@ -153,24 +189,45 @@ def sample(
     steps: int = 5,
     generator: torch.Generator,
     guidance: Guidance | None = None,
+    solver: str = "euler",
+    schedule: str = "uniform",
+    velocity: VelocityField | None = None,
 ) -> torch.Tensor:
-    """K = num_samples trajectories per context row by Euler integration of dz/dtau = v(z, tau, C)
-    [- guidance(z, normalizer, K)] from tau = 0 (z ~ N(0, I)) to tau = 1; returns (B, K, 2, n+1) metres.
+    """K = num_samples trajectories per context row by integrating dz/dtau = f(z, tau) = v(z, tau, C)
+    [- guidance(z, normalizer, K)] from tau = 0 (z ~ N(0, I)) to tau = 1 with `solver` over the `steps` intervals
+    of the `schedule` time grid (`evaluations(solver, steps)` network calls); returns (B, K, 2, n+1) metres.
+    The guidance is part of f, so it is evaluated wherever the field is.
 
-    The context (batch B) is encoded once by the caller and shared by the K draws. The model's mode
-    (train/eval) is left as the caller set it.
+    The context (batch B) is encoded once by the caller and shared by the K draws. `velocity` (default
+    `model.velocity`) computes v; the model's mode (train/eval) is left as the caller set it.
     """
     if not (isinstance(num_samples, int) and num_samples >= 1):
         raise ConfigError(f"num_samples must be a positive integer, got {num_samples!r}")
-    if not (isinstance(steps, int) and steps >= 1):
-        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+    grid = time_grid(steps, schedule)
+    evaluations(solver, steps)  # checks the solver's name
+    velocity = model.velocity if velocity is None else velocity
     batch = context.pooled.shape[0]
     mean = model.normalizer.xi_mean
     z = torch.randn((batch * num_samples, *mean.shape), generator=generator, dtype=mean.dtype, device=mean.device)
-    dt = 1.0 / steps
+
+    def f(z: torch.Tensor, tau: float) -> torch.Tensor:
+        v = velocity(z, tau, context)
+        return v if guidance is None else v - guidance(z, model.normalizer, num_samples)
+
+    previous = None  # (h, f) of the previous step, for ab2
     for s in range(steps):
-        v = model.velocity(z, s * dt, context)
-        if guidance is not None:
-            v = v - guidance(z, model.normalizer, num_samples)
-        z = z + dt * v
+        t = grid[s]
+        h = 1.0 / steps if schedule == "uniform" else grid[s + 1] - t
+        k1 = f(z, t)
+        if solver == "euler" or (solver == "ab2" and previous is None):
+            z = z + h * k1
+        elif solver == "ab2":  # variable-step Adams-Bashforth 2: extrapolate f linearly from the last two steps
+            h0, k0 = previous
+            z = z + h * ((1 + h / (2 * h0)) * k1 - (h / (2 * h0)) * k0)
+        elif solver == "midpoint":
+            z = z + h * f(z + (0.5 * h) * k1, t + 0.5 * h)
+        else:  # heun: the trapezoid of the slopes at both ends of the step
+            k2 = f(z + h * k1, t + h)
+            z = z + (0.5 * h) * (k1 + k2)
+        previous = (h, k1)
     return model.normalizer.denormalize_xi(z).unflatten(0, (batch, num_samples))

@@ -158,7 +158,9 @@ class ConditionalUNet1D(nn.Module):
         if xi.shape[0] % pooled.shape[0]:
             raise ConfigError(f"xi batch {xi.shape[0]} is not a multiple of the context batch {pooled.shape[0]}")
         draws = xi.shape[0] // pooled.shape[0]
-        tau = torch.as_tensor(tau, dtype=xi.dtype, device=xi.device).expand(pooled.shape[0])  # (B,)
+        if not isinstance(tau, torch.Tensor):  # (a tensor tau stays an input of a traced copy, not a constant)
+            tau = torch.tensor(tau, device=xi.device)
+        tau = tau.to(xi.dtype).expand(pooled.shape[0])  # (B,)
         cond = torch.cat([self.time_embedding(tau), pooled], dim=-1)  # (B, time_dim + D)
         if tokens is not None:
             tokens = tokens.repeat_interleave(draws, dim=0)  # (B * K, T, D)

@@ -33,7 +33,8 @@ import torch
 
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.models.checkpoint import load_model
-from crowdfm.models.flow import FlowModel, sample
+from crowdfm.models.flow import SCHEDULES, SOLVERS, FlowModel, sample
+from crowdfm.models.frozen import FrozenField
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
@@ -46,7 +47,7 @@ from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS
 
 MAX_STEPS = 100
-"""the most Euler steps a planning cycle may take (each is one U-Net pass, ~5 ms on one core)"""
+"""the most ODE steps a planning cycle may take (each is one or two U-Net passes, ~4-6 ms each on one core)"""
 MAX_SAMPLES = 4096
 """the most trajectories a planning cycle may draw"""
 
@@ -61,7 +62,16 @@ class CrowdFMConfig:
     num_samples: int = 64
     """K, trajectories drawn per cycle"""
     steps: int = 5
-    """Euler steps of the flow ODE"""
+    """steps of the flow ODE (intervals of the time grid; `solver` sets the network evaluations per step)"""
+    solver: str = "euler"
+    """ODE solver of the flow (`crowdfm.models.flow.SOLVERS`): "euler" (what the flow was trained and measured
+    with), "midpoint" / "heun" (2 evaluations a step), "ab2" (Adams-Bashforth, 1 evaluation a step)"""
+    schedule: str = "uniform"
+    """time grid of the ODE steps (`crowdfm.models.flow.SCHEDULES`): "uniform", "late", "early"; see
+    docs and bench/bench_solvers.py for what each costs and gives"""
+    freeze: bool = True
+    """run the U-Net as frozen TorchScript (`crowdfm.models.frozen`): the same samples up to float rounding,
+    ~25% less time per network evaluation on a CPU; False: the eager module"""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     """collision-cost guidance (scale 0 turns it off)"""
     project: bool = True
@@ -94,8 +104,13 @@ class CrowdFMConfig:
                           ("safety", SafetyModel), ("robot", RobotSpec)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"CrowdFMConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
-        if not isinstance(self.project, bool):
-            raise ConfigError(f"CrowdFMConfig.project must be True or False, got {self.project!r}")
+        for name in ("project", "freeze"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"CrowdFMConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"CrowdFMConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
+        if self.schedule not in SCHEDULES:
+            raise ConfigError(f"CrowdFMConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
 
     def cost_function(self) -> CostFunction:
         """The cost function this configuration selects with (weights, safety model, robot)."""
@@ -122,6 +137,7 @@ class CrowdFMPlanner:
                     f"the package ships no flow weights yet ({directory}); train with `crowdfm train-flow`")
             model = load_model(directory)
         self.model = model.eval()
+        self.velocity = FrozenField(self.model) if self.config.freeze else None  # None: model.velocity, eager
         self.cost = self.config.cost_function()
         self.projection = Projection(self.config.projection, robot=self.config.robot)
         self.scorer = None
@@ -168,7 +184,8 @@ class CrowdFMPlanner:
             near = cfg.safety.obstacles(obs, cfg.guidance.max_points, None)  # the nearest points, every pedestrian
             guidance = CollisionGuidance(cfg.guidance, near, cfg.safety.distance(near, "guidance", cfg.robot))
         xi = sample(self.model, context, cfg.num_samples, steps=cfg.steps, generator=generator or self.generator,
-                    guidance=guidance)[0]  # (K, 2, n+1) ego frame, metres
+                    guidance=guidance, solver=cfg.solver, schedule=cfg.schedule,
+                    velocity=self.velocity)[0]  # (K, 2, n+1) ego frame, metres
         timings["flow"] = _ms(t0)
 
         t0 = time.perf_counter()

@@ -65,8 +65,12 @@ HUMAN = HumanConfig()
 """how human samples are made (the data module's defaults)"""
 OBS_KEYS = tuple(f.name for f in fields(Observation))
 _ROW_KEYS = ("future", "speed", "scale", "candidates", "residual", "ped_id", "frame", "source", "scene")
-NOT_CANDIDATES = ("checkpoint", "selector", "scorer_checkpoint", "cost")
-"""the planner settings that do not change the candidates (left out of the cache key)"""
+NOT_CANDIDATES = ("checkpoint", "selector", "scorer_checkpoint", "cost", "freeze")
+"""the planner settings that do not change the candidates (left out of the cache key; `freeze` changes them by
+float rounding at most)"""
+KEYED_IF_CHANGED = {"solver": "euler", "schedule": "uniform"}
+"""planner settings added after caches were made: in the key only when not at these defaults, so that the keys
+of existing caches (made with the defaults) stay valid"""
 
 
 # ---------------------------------------------------------------------------------------------- settings
@@ -114,7 +118,8 @@ class CandidateConfig:
     def key_settings(self) -> dict:
         """Every setting that changes the candidates (what the cache key hashes)."""
         settings = asdict(self)
-        settings["planner"] = {k: v for k, v in settings["planner"].items() if k not in NOT_CANDIDATES}
+        settings["planner"] = {k: v for k, v in settings["planner"].items() if k not in NOT_CANDIDATES
+                               and not (k in KEYED_IF_CHANGED and v == KEYED_IF_CHANGED[k])}
         return settings
 
 
