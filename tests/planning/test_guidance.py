@@ -140,3 +140,19 @@ def test_guidance_config_rejects_bad_values():
     for field, value in [("scale", -1.0), ("scale", float("nan")), ("max_points", -1), ("max_points", True)]:
         with pytest.raises(ConfigError, match=f"GuidanceConfig.{field}"):
             GuidanceConfig(**{field: value})
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10**6), batch=st.integers(1, 3), draws=st.integers(1, 6), points=st.integers(0, 12),
+       peds=st.integers(0, 4), d_point=st.floats(0.3, 1.2), d_ped=st.floats(0.3, 1.2))
+def test_closed_form_guidance_gradient_equals_autograd_on_random_scenes(seed, batch, draws, points, peds, d_point,
+                                                                        d_ped):
+    rng = np.random.default_rng(seed)
+    observations = [scene(points=rng.uniform([0, -2], [4, 2], (points, 2)),
+                          peds=np.concatenate([rng.uniform([0, -2], [4, 2], (peds, 2)), rng.normal(0, 0.5, (peds, 2))], 1))
+                    for _ in range(batch)]
+    guidance = guidance_for(observations, d_point, d_ped, dtype=torch.float64)
+    norm = normalizer64()
+    z = torch.as_tensor(rng.normal(0, 1, (batch * draws, 2, 11)))
+    torch.testing.assert_close(guidance.gradient(z, norm, draws), guidance.gradient_autograd(z, norm, draws),
+                               rtol=1e-9, atol=1e-12)

@@ -19,6 +19,7 @@ import torch
 
 from crowdfm.errors import ConfigError
 from crowdfm.models.normalizer import Normalizer
+from crowdfm.planning.kernels import hinge_offsets
 from crowdfm.planning.obstacles import ObstacleSet, predict
 from crowdfm.planning.selection import sq_dist
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
@@ -69,17 +70,15 @@ class CollisionGuidance:
         times = torch.as_tensor(basis.times, dtype=states.dtype, device=states.device)
         self.obstacles = predict(states, times)  # (B, O, N, 2)
         self.mask, self.distance = mask, distance.expand(mask.shape)  # (B, O, N, 2), (B, O), (B, O)
-        # For `gradient`: x/y leading and contiguous (CPU elementwise work is slow over a trailing axis of 2);
-        # with one observation (a planning cycle) only the active slots are kept, else masked ones are at inf.
+        # For `gradient`: the slots' positions (B', 2, O', N) and squared distances (B', O') as the kernel takes
+        # them; with one observation (a planning cycle) only the active slots, else masked ones at -inf.
         if self.mask.shape[0] == 1:
             active = self.mask[0]
-            self._obstacles_xy = self.obstacles[:, active].permute(3, 0, 1, 2)[:, :, None].contiguous()  # (2, 1, 1, O', N)
-            self._d2 = torch.square(self.distance[:, active])[:, None, :, None]  # (1, 1, O', 1)
-            self._masked = None
+            self._obstacles_xy = self.obstacles[:, active].permute(0, 3, 1, 2).contiguous()  # (1, 2, O', N)
+            self._d2 = torch.square(self.distance[:, active]).contiguous()  # (1, O')
         else:
-            self._obstacles_xy = self.obstacles.permute(3, 0, 1, 2)[:, :, None].contiguous()  # (2, B, 1, O, N)
-            self._d2 = torch.square(self.distance)[:, None, :, None]  # (B, 1, O, 1)
-            self._masked = ~self.mask[:, None, :, None]  # (B, 1, O, 1)
+            self._obstacles_xy = self.obstacles.permute(0, 3, 1, 2).contiguous()  # (B, 2, O, N)
+            self._d2 = torch.square(self.distance).masked_fill(~self.mask, float("-inf")).contiguous()  # (B, O)
 
     def __call__(self, z: torch.Tensor, normalizer: Normalizer, num_samples: int) -> torch.Tensor:
         """The sampler's correction scale * dL/dz for normalised z (B * K, 2, n+1)."""
@@ -99,24 +98,17 @@ class CollisionGuidance:
     def gradient(self, z: torch.Tensor, normalizer: Normalizer, num_samples: int) -> torch.Tensor:
         """d/dz of sum L_collision(denormalise(z)) for normalised z (B * K, 2, n+1) -> (B * K, 2, n+1).
 
-        Closed form (half the time of autograd through `cost`; `gradient_autograd` is the reference the tests
-        compare it with): dL/dp_k = -(2/N)(p_k - o_m*(k)) where the hinge is active, m* the slot of largest
-        d_m^2 - ||p_k - o_m||^2, else 0; then through the Bernstein matrix to the coefficients and through the
-        normaliser to z."""
+        Closed form (`gradient_autograd` is the reference the tests compare it with): dL/dp_k = -(2/N)(p_k -
+        o_m*(k)) where the hinge is active, m* the slot of largest d_m^2 - ||p_k - o_m||^2, else 0 (the offsets
+        come from one fused loop, `crowdfm.planning.kernels.hinge_offsets`); then through the Bernstein matrix
+        to the coefficients and through the normaliser to z."""
         P = self.basis.torch_matrices(z.dtype, z.device)[0]  # (N, n+1)
         coeffs = normalizer.denormalize_xi(z)  # (B*K, 2, n+1)
-        batch, N = self.mask.shape[0], P.shape[0]
-        pos = (coeffs @ P.T).transpose(0, 1).reshape(2, batch, num_samples, N)  # (2, B, K, N)
-        if self._obstacles_xy.shape[3] == 0:  # no active obstacle: no hinge
+        if self._obstacles_xy.shape[2] == 0:  # no active obstacle: no hinge
             return torch.zeros_like(z)
-        diff = pos[:, :, :, None, :] - self._obstacles_xy  # (2, B, K, O, N)
-        excess = torch.square(diff[0]).addcmul_(diff[1], diff[1]).sub_(self._d2)  # (B, K, O, N)
-        if self._masked is not None:
-            excess.masked_fill_(self._masked, float("inf"))
-        nearest, idx = excess.min(dim=2)  # (B, K, N)
-        g = diff.gather(3, idx[None, :, :, None].expand(2, -1, -1, -1, -1)).squeeze(3)  # (2, B, K, N) p - o_m*
-        weight = (nearest < 0).to(z.dtype) * (-2.0 / N)  # (B, K, N)
-        grad_c = ((g * weight).reshape(2, -1, N) @ P).transpose(0, 1)  # (B*K, 2, n+1)
+        pos = coeffs @ P.T  # (B*K, 2, N)
+        g = hinge_offsets(pos.numpy(), self._obstacles_xy.to(z.dtype).numpy(), self._d2.to(z.dtype).numpy(), num_samples)
+        grad_c = torch.from_numpy(g).mul_(-2.0 / P.shape[0]) @ P  # (B*K, 2, n+1)
         return grad_c * normalizer.xi_std
 
     def gradient_autograd(self, z: torch.Tensor, normalizer: Normalizer, num_samples: int) -> torch.Tensor:

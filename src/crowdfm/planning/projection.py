@@ -39,6 +39,7 @@ import torch
 
 from crowdfm.errors import ConfigError, CrowdFMError
 from crowdfm.observation import Observation
+from crowdfm.planning.kernels import alpha_d_step
 from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
@@ -149,16 +150,12 @@ class Projection:
         Non-finite coeffs, init, radii, end or active obstacles raise CrowdFMError naming the argument.
         """
         coeffs, init, obstacles, mask, radii, end = self._validate(coeffs, init, obstacles, mask, radii, end)
-        out = self._iterate(coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix=False)
-        if not bool(torch.isfinite(out[0]).all()):  # rare: a sample exactly on an active obstacle centre
-            out = self._iterate(coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix=True)
-        return out
+        return self._iterate(coeffs, init, obstacles, mask, radii, end, track_history)
 
-    def _iterate(self, coeffs, init, obstacles, mask, radii, end, track_history, on_centre_fix):
-        """The alternating minimisation on validated inputs. on_centre_fix: treat a sample exactly on an active
-        obstacle centre as the reference does (atan2(0, 0) = 0 pushes it along +x); without it that sample's
-        push is 0 * inf = NaN, which project() detects and reruns with the fix (it costs a few ops per
-        iteration, so it is off on the first try)."""
+    def _iterate(self, coeffs, init, obstacles, mask, radii, end, track_history):
+        """The alternating minimisation on validated inputs. The alpha/d step (every obstacle slot, the speed and
+        acceleration at every time) is one fused loop, `crowdfm.planning.kernels.alpha_d_step`; the rest is a few
+        small matmuls per iteration."""
         cfg = self.config
         dtype, device = coeffs.dtype, coeffs.device
         K_all, E_all, H_all, MT, times, bound = self._tensors(dtype, device)
@@ -166,26 +163,16 @@ class Projection:
         B, n = coeffs.shape[0], coeffs.shape[2]
         N = times.shape[0]
         rho = cfg.rho
-        # Layout: the axis (x, y) leads every tensor and the obstacle slot comes next, (2, O, B, N), so that
-        # elementwise work runs over contiguous (B, N) planes (torch on CPU is slow at broadcasting over a
-        # trailing dimension of size 2) and sums over the slots are sums of whole planes or one matmul.
+        # Layout: the axis (x, y) leads, (2, B, ...), rows x of every sample then y: the c-update is one matmul
+        # over (2B, n) and the obstacle step reads the positions as (2, B, N) planes.
 
         if mask.shape[0] == 1:  # one obstacle set for the whole batch: keep only its active slots
             keep = mask[0].nonzero().squeeze(1)
             obstacles, radii, mask = obstacles[:, keep], radii[:, keep], mask[:, keep]
-        O = obstacles.shape[1]
-        # Obstacles over the horizon, masked slots zeroed (their values never reach the arithmetic).
+        # Masked slots (per-sample sets) zeroed and given radius 0: a zero radius never pushes, so r_o = 0 there
+        # (their values, NaN included, never reach the arithmetic).
         obstacles = torch.where(mask[..., None], obstacles, torch.zeros((), dtype=dtype, device=device))
-        states = obstacles.permute(2, 1, 0)[..., None]  # (4, O, B|1, 1)
-        o_xy = states[:2] + states[2:] * times  # (2, O, B|1, N) predicted at constant velocity
-        # Circle radius per slot, 0 for masked slots: a zero radius never pushes, so r_o = 0 there. A masked
-        # slot's squared distance is offset by 1 so that it is never 0 (its push stays 1 - 0 * 1 -> 0).
-        a = (radii * mask).T[..., None]  # (O, B|1, 1)
-        masked = None if bool(mask.all()) else (~mask).to(dtype).T[..., None]  # (O, B|1, 1): None if all active
-        shared = obstacles.shape[0] == 1  # one obstacle set: sum_j o_j s_j is one matmul (see residuals)
-        if shared:
-            o_lin = obstacles[0].T.contiguous()  # (4, O): position and velocity of each slot at t = 0
-        one = torch.ones((), dtype=dtype, device=device)
+        step_args = (obstacles.contiguous().numpy(), (radii * mask).contiguous().numpy(), times.numpy(), bound.numpy())
 
         count = mask.sum(dim=1).expand(B)  # (B,) active slots per sample: it selects the linear maps
         if bool((count == count[0]).all()):  # the same maps for the batch: plain matmuls over (2B, k)
@@ -201,59 +188,35 @@ class Projection:
             b_eq = torch.cat([b_eq, end.expand(B, -1)[:, None, :]], dim=1)  # (B, 4, 2) and the end point
         b_eq = b_eq.permute(2, 0, 1).reshape(2 * B, -1)  # (2B, E)
         c_bar = coeffs.transpose(0, 1).reshape(2 * B, n)  # (2B, n): rows x of every sample, then y
-        a = a.expand(O, B, N).contiguous()  # (O, B, N): a same-shape operand takes torch's vectorised path (3x)
 
         def residuals(c):
-            """alpha/d step at coefficients c (2B, n): R = [sum_j r_o, r_v, r_a] (2B, 3N) and (d2, s) (O, B, N),
-            the squared distance to each obstacle and the push factor, r_o = -w s, |r_o| = sqrt(d2) s."""
+            """alpha/d step at coefficients c (2B, n): R = [sum_j r_o, r_v, r_a] (2B, 3N) and the squared norms of
+            r_o, r_v, r_a (3, B)."""
             xva = (c @ MT).view(2, B, 3 * N)  # positions, velocities, accelerations at the sample times
-            pos = xva[..., :N]  # (2, B, N)
-            w = pos[:, None] - o_xy  # (2, O, B, N) offset from each obstacle
-            d2 = torch.square(w[0]) if masked is None else torch.addcmul(masked, w[0], w[0])
-            d2.addcmul_(w[1], w[1])  # (O, B, N)
-            if on_centre_fix:
-                on_centre = (d2 == 0).to(dtype)
-                w = torch.stack([w[0] + on_centre, w[1]])
-                d2 = d2 + on_centre
-            s = torch.addcmul(-one, d2.rsqrt(), a).clamp_(min=0.0)  # (O, B, N) a / |w| - 1, clamped
-            if shared and not on_centre_fix:
-                # sum_j w_j s_j = x sum_j s_j - sum_j (o_j + v_j t) s_j: one (4, O) @ (O, B N) matmul instead
-                # of forming w s. (Float rounding: |x| sum_j s_j eps, ~1e-6 m in float32 for metre-scale scenes.)
-                ov = (o_lin @ s.view(O, B * N)).view(4, B, N)  # sum_j o_j s_j and sum_j v_j s_j
-                ws = pos * s.sum(dim=0) - torch.addcmul(ov[:2], ov[2:], times)  # (2, B, N)
-            else:
-                ws = (w * s).sum(dim=1)  # (2, B, N)
-            va = xva[..., N:]  # (2, B, 2N)
-            scale = torch.addcmul(one, torch.square(va[0]).addcmul_(va[1], va[1]).rsqrt_(), bound, value=-1.0)
-            R = torch.cat([ws.neg_(), va * scale.clamp_(min=0.0)], dim=2)  # (2, B, 3N)
-            return R.view(2 * B, 3 * N), (d2, s)
+            R, sq = alpha_d_step(xva.numpy(), *step_args)
+            return torch.from_numpy(R).view(2 * B, 3 * N), torch.from_numpy(sq)
 
-        def residual_norms(R, push):
+        def residual_norms(sq):
             """||r_o||_F, ||r_v||_F, ||r_a||_F per sample: 3 x (B,)."""
-            d2, s = push
-            R = R.view(2, B, 3 * N)
-            r_o = torch.sqrt((d2 * s * s).sum(dim=(0, 2)))  # |r_o| = |w| s at every (slot, time)
-            r_v = torch.sqrt((R[..., N:2 * N] ** 2).sum(dim=(0, 2)))
-            r_a = torch.sqrt((R[..., 2 * N:] ** 2).sum(dim=(0, 2)))
-            return r_o, r_v, r_a
+            return tuple(torch.sqrt(sq))
 
         # Initialisation from c_bar: alpha, d (the targets), lambda = 0. The c-update's right-hand side is
         # c_bar + lam + rho (targets @ M) with targets = W xva - R (sum_j b_oj = m x - sum_j r_oj for the
         # obstacles, v - r_v, acc - r_a) and rho (W xva) @ M = c_prev G_m, folded into H_m = G_m K_m.
         const = lin(lin(torch.zeros_like(c_bar), c_bar, K), b_eq, E)  # (2B, n): the unchanging part
-        R, push = residuals(c_bar)
+        R, sq = residuals(c_bar)
         Z = R @ M  # (2B, n)
         lam = torch.zeros_like(c_bar)  # (2B, n) multipliers
         c = c_bar
         history = []
         for it in range(cfg.iterations):
             c = lin(lin(const, torch.add(lam, Z, alpha=-rho), K), c, H)  # (2B, n) the c-update
-            R, push = residuals(c)  # the alpha/d update
+            R, sq = residuals(c)  # the alpha/d update
             Z = R @ M
             lam = torch.add(lam, Z, alpha=-rho)  # the multiplier update
             if track_history:
-                history.append(sum(residual_norms(R, push)))
-        r_o, r_v, r_a = residual_norms(R, push)
+                history.append(sum(residual_norms(sq)))
+        r_o, r_v, r_a = residual_norms(sq)
         info = {"obstacle": r_o, "velocity": r_v, "acceleration": r_a}
         if track_history:
             info["history"] = torch.stack(history)
@@ -268,6 +231,8 @@ class Projection:
         if coeffs.ndim != 3 or coeffs.shape[1:] != (2, n) or coeffs.shape[0] < 1:
             raise CrowdFMError(f"coeffs must have shape (B, 2, {n}), got {tuple(coeffs.shape)}")
         dtype, device, B = coeffs.dtype, coeffs.device, coeffs.shape[0]
+        if device.type != "cpu":
+            raise CrowdFMError(f"the projection runs on the CPU (its obstacle step is a numba loop), got coeffs on {device}")
         as_t = lambda x: torch.as_tensor(x, dtype=dtype, device=device)  # noqa: E731
         init, obstacles, radii = as_t(init), as_t(obstacles), as_t(radii)
         mask = torch.as_tensor(mask, device=device)
