@@ -236,23 +236,26 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
     assert plan.chosen == int(torch.argmax(score))
 
 
-def test_frozen_and_eager_u_net_plan_alike(checkpoint):
-    """`freeze` (the default) changes nothing but float rounding: same candidates, same choice."""
-    for name in ("cfm", "crowdfm-cost"):
+def test_frozen_and_eager_networks_plan_alike(checkpoint):
+    """`freeze` (the default: encoder, U-Net and scorer frozen) changes nothing but float rounding: same
+    candidates, same choice, same scores."""
+    for name in ("cfm", "crowdfm"):
         frozen, eager = planner(name, checkpoint), planner(name, checkpoint, freeze=False)
         assert frozen.velocity is not None and eager.velocity is None
         for seed in range(3):
             a, b = frozen.plan(crowded(seed)), eager.plan(crowded(seed))
             np.testing.assert_allclose(a.candidates, b.candidates, atol=1e-4)
+            np.testing.assert_allclose(a.costs, b.costs, rtol=1e-4, atol=1e-4)
             assert a.chosen == b.chosen
 
 
 @pytest.mark.parametrize("solver,schedule", [("heun", "uniform"), ("midpoint", "late"), ("ab2", "early")])
 def test_other_ode_solvers_plan_through_the_config(checkpoint, solver, schedule):
-    p = planner("crowdfm-cost", checkpoint, solver=solver, schedule=schedule, steps=2)
+    p = make_planner("crowdfm-cost", checkpoint=checkpoint, num_samples=K, steps=2, solver=solver, schedule=schedule)
     plan = p.plan(crowded())
     assert_valid_plan(plan)
-    assert not np.allclose(plan.candidates, planner("crowdfm-cost", checkpoint, steps=2).plan(crowded()).candidates)
+    euler = make_planner("crowdfm-cost", checkpoint=checkpoint, num_samples=K, steps=2).plan(crowded())
+    assert not np.allclose(plan.candidates, euler.candidates)
 
 
 @pytest.mark.parametrize("field,value,message", [("solver", "rk4", "solver must be one of"),

@@ -34,7 +34,7 @@ import torch
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.models.checkpoint import load_model
 from crowdfm.models.flow import SCHEDULES, SOLVERS, FlowModel, sample
-from crowdfm.models.frozen import FrozenField
+from crowdfm.models.frozen import FrozenEncoder, FrozenField, FrozenScorer
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
@@ -70,8 +70,8 @@ class CrowdFMConfig:
     """time grid of the ODE steps (`crowdfm.models.flow.SCHEDULES`): "uniform", "late", "early"; see
     docs and bench/bench_solvers.py for what each costs and gives"""
     freeze: bool = True
-    """run the U-Net as frozen TorchScript (`crowdfm.models.frozen`): the same samples up to float rounding,
-    ~25% less time per network evaluation on a CPU; False: the eager module"""
+    """run the networks (encoder, U-Net, scorer) as frozen TorchScript (`crowdfm.models.frozen`): the same
+    results up to float rounding in less time on a CPU; False: the eager modules"""
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     """collision-cost guidance (scale 0 turns it off)"""
     project: bool = True
@@ -137,7 +137,9 @@ class CrowdFMPlanner:
                     f"the package ships no flow weights yet ({directory}); train with `crowdfm train-flow`")
             model = load_model(directory)
         self.model = model.eval()
-        self.velocity = FrozenField(self.model) if self.config.freeze else None  # None: model.velocity, eager
+        # The networks as frozen TorchScript (the same results up to float rounding), or the eager modules.
+        self.velocity = FrozenField(self.model) if self.config.freeze else None  # None: model.velocity
+        self.encode = FrozenEncoder(self.model) if self.config.freeze else self.model.encode
         self.cost = self.config.cost_function()
         self.projection = Projection(self.config.projection, robot=self.config.robot)
         self.scorer = None
@@ -150,7 +152,9 @@ class CrowdFMPlanner:
                     f"selector 'scorer': no scorer weights in {scorer_dir}; train them with `crowdfm train-scorer`"
                     + ("" if self.config.scorer_checkpoint else " (the package ships none yet)")
                     + ", or use selector=cost (planner crowdfm-cost)")
-            self.scorer = load_scorer(scorer_dir)
+            self.scorer = load_scorer(scorer_dir).eval()
+        self.score = None if self.scorer is None else (
+            FrozenScorer(self.scorer) if self.config.freeze else lambda inputs, xi: self.scorer(inputs, xi, None))
         self.generator = torch.Generator()
         self.reset()
 
@@ -175,7 +179,7 @@ class CrowdFMPlanner:
         cfg, timings = self.config, {} if timings is None else timings
         t0 = time.perf_counter()
         inputs = observation_batch([self._model_view(obs)])
-        context = self.model.encode(inputs)
+        context = self.encode(inputs)
         timings["encode"] = _ms(t0)
 
         t0 = time.perf_counter()
@@ -208,7 +212,7 @@ class CrowdFMPlanner:
         t0 = time.perf_counter()
         scene = self.cost.scene(obs)  # every point and pedestrian
         if self.scorer is not None:
-            rank = -self.scorer(inputs, xi[None], None)[0]  # (K,) minus the logits
+            rank = -self.score(inputs, xi[None])[0]  # (K,) minus the logits
         else:
             rank = self.cost.score(xi, residual, scene)  # (K,) J
         choice = self.cost.select(xi, rank, scene)
