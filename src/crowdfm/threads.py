@@ -9,6 +9,7 @@ of a pool. Parallelism comes from processes (`--workers N`), not threads.
     with torch_threads(1):     # set, and restored on exit
         ...
     pool = ProcessPoolExecutor(n, initializer=set_torch_threads, initargs=(1,))
+    make_planner("crowdfm", split=cycle_split(processes=n))   # one cycle over 2 threads only on cores of its own
 """
 
 from __future__ import annotations
@@ -47,3 +48,23 @@ def torch_threads(n: int = DEFAULT_TORCH_THREADS) -> Iterator[int]:
         yield n
     finally:
         torch.set_num_threads(previous)
+
+
+def cycle_split(cores: int | None = None, processes: int = 1) -> int:
+    """The rule for `CrowdFMConfig.split`, how many threads one planning cycle's K candidates run on.
+
+    Split only over cores that are the planner's alone: 2 when each planning process has at least two usable
+    cores to itself (`cores // processes >= 2`: a robot's computer running one planner, `crowdfm run
+    --workers 1` on an idle multi-core machine), else 1 (`crowdfm run --workers N` with N >= cores / 2, a core
+    shared with another job, or a busy neighbour: a second thread then waits for a core and the cycle gets
+    slower, as extra OpenMP threads do, bench/bench_busy.py). torch's own intra-op threads stay at 1 either way:
+    the cycle's operations are too small for torch to split them well (bench/bench_threads.py measures 1 and 2
+    torch threads and split = 2 side by side). Never more than 2: more was not measured.
+
+    cores: usable cores (None: this process's CPU affinity); processes: planning processes sharing them.
+    """
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if cores is None else check_threads(cores, "cores")
+    check_threads(processes, "processes")
+    return 2 if cores // processes >= 2 else 1

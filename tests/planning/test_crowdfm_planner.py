@@ -266,3 +266,19 @@ def test_bad_solver_settings_are_named(field, value, message):
 
     with pytest.raises(ConfigError, match=message):
         CrowdFMConfig(**{field: value})
+
+
+def test_split_over_threads_plans_alike(checkpoint):
+    """`split` runs parts of the K candidates on other threads from one noise draw: the same plan."""
+    for name in ("cfm", "crowdfm"):
+        one, two = planner(name, checkpoint), planner(name, checkpoint, split=3)
+        for seed in range(2):
+            a, b = one.plan(crowded(seed)), two.plan(crowded(seed))
+            np.testing.assert_allclose(a.candidates, b.candidates, atol=1e-5)
+            assert a.chosen == b.chosen
+    from crowdfm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="split must be at most num_samples"):
+        CrowdFMConfig(num_samples=4, split=5)
+    with pytest.raises(ConfigError, match="split must be an integer"):
+        CrowdFMConfig(split=0)

@@ -180,6 +180,12 @@ def evaluations(solver: str, steps: int) -> int:
     return 2 * steps if solver in ("midpoint", "heun") else steps
 
 
+def draw_noise(model: FlowModel, rows: int, generator: torch.Generator) -> torch.Tensor:
+    """z at tau = 0 for `rows` = B * K draws, (rows, 2, n+1) ~ N(0, I): what `sample` draws from `generator`."""
+    mean = model.normalizer.xi_mean
+    return torch.randn((rows, *mean.shape), generator=generator, dtype=mean.dtype, device=mean.device)
+
+
 @torch.no_grad()
 def sample(
     model: FlowModel,
@@ -192,6 +198,7 @@ def sample(
     solver: str = "euler",
     schedule: str = "uniform",
     velocity: VelocityField | None = None,
+    noise: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """K = num_samples trajectories per context row by integrating dz/dtau = f(z, tau) = v(z, tau, C)
     [- guidance(z, normalizer, K)] from tau = 0 (z ~ N(0, I)) to tau = 1 with `solver` over the `steps` intervals
@@ -199,7 +206,9 @@ def sample(
     The guidance is part of f, so it is evaluated wherever the field is.
 
     The context (batch B) is encoded once by the caller and shared by the K draws. `velocity` (default
-    `model.velocity`) computes v; the model's mode (train/eval) is left as the caller set it.
+    `model.velocity`) computes v; `noise` (B * K, 2, n+1), when given, is z at tau = 0 instead of a draw from
+    `generator` (`draw_noise` makes the same draw: a caller can split the K draws into parts and integrate each
+    on its own). The model's mode (train/eval) is left as the caller set it.
     """
     if not (isinstance(num_samples, int) and num_samples >= 1):
         raise ConfigError(f"num_samples must be a positive integer, got {num_samples!r}")
@@ -207,8 +216,13 @@ def sample(
     evaluations(solver, steps)  # checks the solver's name
     velocity = model.velocity if velocity is None else velocity
     batch = context.pooled.shape[0]
-    mean = model.normalizer.xi_mean
-    z = torch.randn((batch * num_samples, *mean.shape), generator=generator, dtype=mean.dtype, device=mean.device)
+    if noise is None:
+        z = draw_noise(model, batch * num_samples, generator)
+    elif noise.shape != (batch * num_samples, *model.normalizer.xi_mean.shape):
+        raise ConfigError(f"noise must have shape ({batch * num_samples}, {', '.join(map(str, model.normalizer.xi_mean.shape))})"
+                          f" for {batch} context rows x {num_samples} draws, got {tuple(noise.shape)}")
+    else:
+        z = noise
 
     def f(z: torch.Tensor, tau: float) -> torch.Tensor:
         v = velocity(z, tau, context)

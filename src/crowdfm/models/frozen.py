@@ -20,6 +20,7 @@ is the one of its runtimes that is faster here (a torch.export module runs as sl
 
 from __future__ import annotations
 
+import threading
 import warnings
 from collections.abc import Mapping
 
@@ -62,12 +63,15 @@ class FrozenModule:
         _check_eval(module)
         self.module = module
         self.copies: dict[tuple, torch.jit.ScriptModule] = {}
+        self._lock = threading.Lock()  # one trace at a time (the planner may call from two threads)
 
     def __call__(self, *args):
         key = _signature(args)
         frozen = self.copies.get(key)
         if frozen is None:
-            frozen = self.copies[key] = self._freeze(args)
+            with self._lock:
+                frozen = self.copies.get(key) or self._freeze(args)
+                self.copies[key] = frozen
         return frozen(*args)
 
     def _freeze(self, args: tuple) -> torch.jit.ScriptModule:

@@ -2,8 +2,8 @@
 
 One cycle of `crowdfm` (`CrowdFMPlanner.plan`), file by file:
 1. `crowdfm.models.flow`: encode the observation once (context tokens C);
-2. `crowdfm.models.flow.sample` with `crowdfm.planning.guidance.CollisionGuidance`: K trajectories by Euler
-   integration of the flow, each step guided by -lambda grad L_collision against the obstacle set
+2. `crowdfm.models.flow.sample` with `crowdfm.planning.guidance.CollisionGuidance`: K trajectories by
+   integrating the flow ODE (Euler, or `solver` / `schedule`), each evaluation guided by -lambda grad L_collision against the obstacle set
    (`crowdfm.planning.obstacles`) at the safety model's guidance distances;
 3. `crowdfm.planning.projection`: refine all K with the PRIEST projection (initial position/velocity/acceleration
    pinned, collision, speed and acceleration constraints), which also gives each candidate's residual;
@@ -25,6 +25,7 @@ fields given as keywords override either (`make_planner("crowdfm", selector="cos
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -33,7 +34,7 @@ import torch
 
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.models.checkpoint import load_model
-from crowdfm.models.flow import SCHEDULES, SOLVERS, FlowModel, sample
+from crowdfm.models.flow import SCHEDULES, SOLVERS, FlowModel, draw_noise, sample
 from crowdfm.models.frozen import FrozenEncoder, FrozenField, FrozenScorer
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
@@ -50,6 +51,8 @@ MAX_STEPS = 100
 """the most ODE steps a planning cycle may take (each is one or two U-Net passes, ~4-6 ms each on one core)"""
 MAX_SAMPLES = 4096
 """the most trajectories a planning cycle may draw"""
+MAX_SPLIT = 8
+"""the most threads a cycle's candidates may be split over"""
 
 SHIPPED_FLOW = WEIGHTS_DIR / "flow"
 SHIPPED_SCORER = WEIGHTS_DIR / "scorer"
@@ -69,6 +72,10 @@ class CrowdFMConfig:
     schedule: str = "uniform"
     """time grid of the ODE steps (`crowdfm.models.flow.SCHEDULES`): "uniform", "late", "early"; see
     docs and bench/bench_solvers.py for what each costs and gives"""
+    split: int = 1
+    """run the K candidates as this many parts, each on its own thread (flow and projection; the noise is drawn
+    once, so the candidates are the same up to float rounding): 2 uses two cores for one cycle. The rule for
+    choosing it (2 only on cores of its own), with what was measured, is `crowdfm.threads.cycle_split`"""
     freeze: bool = True
     """run the networks (encoder, U-Net, scorer) as frozen TorchScript (`crowdfm.models.frozen`): the same
     results up to float rounding in less time on a CPU; False: the eager modules"""
@@ -92,7 +99,7 @@ class CrowdFMConfig:
     """seed of the sampler's torch.Generator (reset() reseeds it)"""
 
     def __post_init__(self):
-        for name, high in (("num_samples", MAX_SAMPLES), ("steps", MAX_STEPS)):
+        for name, high in (("num_samples", MAX_SAMPLES), ("steps", MAX_STEPS), ("split", MAX_SPLIT)):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int) and 1 <= v <= high):
                 raise ConfigError(f"CrowdFMConfig.{name} must be an integer in [1, {high}], got {v!r}")
@@ -107,6 +114,8 @@ class CrowdFMConfig:
         for name in ("project", "freeze"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"CrowdFMConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if self.split > self.num_samples:
+            raise ConfigError(f"CrowdFMConfig.split must be at most num_samples = {self.num_samples}, got {self.split}")
         if self.solver not in SOLVERS:
             raise ConfigError(f"CrowdFMConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
         if self.schedule not in SCHEDULES:
@@ -156,6 +165,7 @@ class CrowdFMPlanner:
         self.score = None if self.scorer is None else (
             FrozenScorer(self.scorer) if self.config.freeze else lambda inputs, xi: self.scorer(inputs, xi, None))
         self.generator = torch.Generator()
+        self._pool = ThreadPoolExecutor(self.config.split - 1) if self.config.split > 1 else None
         self.reset()
 
     def reset(self) -> None:
@@ -187,20 +197,38 @@ class CrowdFMPlanner:
         if cfg.guidance.scale > 0:
             near = cfg.safety.obstacles(obs, cfg.guidance.max_points, None)  # the nearest points, every pedestrian
             guidance = CollisionGuidance(cfg.guidance, near, cfg.safety.distance(near, "guidance", cfg.robot))
-        xi = sample(self.model, context, cfg.num_samples, steps=cfg.steps, generator=generator or self.generator,
-                    guidance=guidance, solver=cfg.solver, schedule=cfg.schedule,
-                    velocity=self.velocity)[0]  # (K, 2, n+1) ego frame, metres
+        noise = draw_noise(self.model, cfg.num_samples, generator or self.generator)  # (K, 2, n+1): one draw
+
+        def flow(z: torch.Tensor) -> torch.Tensor:
+            return sample(self.model, context, len(z), steps=cfg.steps, generator=self.generator, guidance=guidance,
+                          solver=cfg.solver, schedule=cfg.schedule, velocity=self.velocity, noise=z)[0]
+
+        xi = torch.cat(self._parts(flow, noise.chunk(cfg.split)))  # (K, 2, n+1) ego frame, metres
         timings["flow"] = _ms(t0)
 
         t0 = time.perf_counter()
         if cfg.project:
             near = cfg.safety.obstacles(obs, cfg.projection.num_static, cfg.projection.num_dynamic)
-            xi, residual, _ = self.projection.project(xi, initial_state(obs), near.states, near.mask,
-                                                      cfg.safety.distance(near, "projection", cfg.robot))
+            init, radii = initial_state(obs), cfg.safety.distance(near, "projection", cfg.robot)
+            parts = self._parts(lambda c: self.projection.project(c, init, near.states, near.mask, radii)[:2],
+                                xi.chunk(cfg.split))
+            xi, residual = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         else:
             residual = torch.zeros(len(xi))
         timings["projection"] = _ms(t0)
         return xi, residual, inputs
+
+    def _parts(self, fn, chunks: tuple) -> list:
+        """fn over the chunks: the first on this thread, the others on the planner's pool (config.split)."""
+        if self._pool is None or len(chunks) == 1:
+            return [fn(c) for c in chunks]
+
+        def in_inference_mode(c):  # inference mode is per thread
+            with torch.inference_mode():
+                return fn(c)
+
+        others = [self._pool.submit(in_inference_mode, c) for c in chunks[1:]]
+        return [fn(chunks[0])] + [f.result() for f in others]
 
     @torch.inference_mode()
     def plan(self, observation: Observation) -> Plan:
