@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from crowdfm.planning.base import make_planner
-from crowdfm.planning.controller import Controller, ControllerConfig
+from crowdfm.planning.controller import Controller
 from crowdfm.sim.scenario import load_scenario
 from crowdfm.sim.world import World, WorldConfig
 from crowdfm.threads import torch_threads
@@ -41,7 +41,7 @@ def plan_times(planner, world: World, cycles: int, budget: float, warmup: int, s
     """Wall time (ms) of each plan() call, driving the robot, after `warmup` cycles: `cycles` of them, or fewer
     once `budget` seconds have passed (but at least `min_cycles`)."""
     robot = world.config.robot
-    controller = Controller(ControllerConfig(v_max=robot.v_max, omega_max=robot.omega_max))
+    controller = Controller(robot=robot)  # the limits of the world's RobotSpec
     times, start, episode = [], time.perf_counter(), 0
 
     def more() -> bool:
