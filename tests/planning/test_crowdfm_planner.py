@@ -234,3 +234,51 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
     scene = p.cost.scene(obs.sanitized())
     score = p.cost.evasion(torch.as_tensor(plan.candidates), scene)
     assert plan.chosen == int(torch.argmax(score))
+
+
+def test_frozen_and_eager_networks_plan_alike(checkpoint):
+    """`freeze` (the default: encoder, U-Net and scorer frozen) changes nothing but float rounding: same
+    candidates, same choice, same scores."""
+    for name in ("cfm", "crowdfm"):
+        frozen, eager = planner(name, checkpoint), planner(name, checkpoint, freeze=False)
+        assert frozen.velocity is not None and eager.velocity is None
+        for seed in range(3):
+            a, b = frozen.plan(crowded(seed)), eager.plan(crowded(seed))
+            np.testing.assert_allclose(a.candidates, b.candidates, atol=1e-4)
+            np.testing.assert_allclose(a.costs, b.costs, rtol=1e-4, atol=1e-4)
+            assert a.chosen == b.chosen
+
+
+@pytest.mark.parametrize("solver,schedule", [("heun", "uniform"), ("midpoint", "late"), ("ab2", "early")])
+def test_other_ode_solvers_plan_through_the_config(checkpoint, solver, schedule):
+    p = make_planner("crowdfm-cost", checkpoint=checkpoint, num_samples=K, steps=2, solver=solver, schedule=schedule)
+    plan = p.plan(crowded())
+    assert_valid_plan(plan)
+    euler = make_planner("crowdfm-cost", checkpoint=checkpoint, num_samples=K, steps=2).plan(crowded())
+    assert not np.allclose(plan.candidates, euler.candidates)
+
+
+@pytest.mark.parametrize("field,value,message", [("solver", "rk4", "solver must be one of"),
+                                                 ("schedule", "cosine", "schedule must be one of"),
+                                                 ("freeze", 1, "freeze must be True or False")])
+def test_bad_solver_settings_are_named(field, value, message):
+    from crowdfm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        CrowdFMConfig(**{field: value})
+
+
+def test_split_over_threads_plans_alike(checkpoint):
+    """`split` runs parts of the K candidates on other threads from one noise draw: the same plan."""
+    for name in ("cfm", "crowdfm"):
+        one, two = planner(name, checkpoint), planner(name, checkpoint, split=3)
+        for seed in range(2):
+            a, b = one.plan(crowded(seed)), two.plan(crowded(seed))
+            np.testing.assert_allclose(a.candidates, b.candidates, atol=1e-5)
+            assert a.chosen == b.chosen
+    from crowdfm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="split must be at most num_samples"):
+        CrowdFMConfig(num_samples=4, split=5)
+    with pytest.raises(ConfigError, match="split must be an integer"):
+        CrowdFMConfig(split=0)
