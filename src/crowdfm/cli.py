@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-flow": ("crowdfm.train.flow:train_flow", "train the flow model on an expert dataset"),
     "eval-flow": ("crowdfm.eval.flow_quality:eval_flow", "flow model quality on the validation split"),
     "train-scorer": ("crowdfm.train.scorer:train_scorer", "train the learned scorer on human trajectories"),
+    "train-drl-vo": ("crowdfm.train.drl_vo:train_drl_vo", "train the DRL-VO baseline with PPO (resumable; needs crowdfm[rl])"),
     "hlp": ("crowdfm.eval.hlp:hlp", "human-likeness (HLP) of selectors on human trajectories"),
     "ros-node": ("crowdfm.ros.node:ros_node", "a planner as a ROS 1 node: scan, odom, people, goal in; cmd_vel out"),
     "ros-sim": ("crowdfm.ros.sim:ros_sim", "the simulator as a ROS 1 robot: scan, odom, people, clock; takes cmd_vel"),

@@ -87,11 +87,17 @@ class RunSpec:
 
     def world_config(self):
         """The WorldConfig of this run: the time limit and the crowd model (passed to CrowdConfig only when it is
-        not the default "pedsim", so that this works with a simulator that has only the PEDSIM crowd)."""
+        not the default "pedsim", so that this works with a simulator that has only the PEDSIM crowd), and the
+        control period of a planner that has its own (a float class attribute `control_dt`; the simulation step
+        stays WorldConfig's)."""
         from crowdfm.sim.crowd import CrowdConfig
         from crowdfm.sim.world import WorldConfig
 
         kwargs = {} if self.time_limit is None else {"time_limit": self.time_limit}
+        period = getattr(planner_factory(self.planner), "control_dt", None)  # a planner's own rate (drl-vo: 20 Hz)
+        if isinstance(period, float):
+            base = WorldConfig()
+            kwargs.update(control_dt=period, substeps=max(1, round(period / base.dt)))
         if self.crowd != "pedsim":
             if "robot_interaction" not in {f.name for f in dataclasses.fields(CrowdConfig)}:
                 raise ConfigError(f"crowd {self.crowd!r} needs CrowdConfig.robot_interaction, which this simulator "
@@ -116,8 +122,13 @@ def build_planner(name: str, overrides: dict) -> Planner:
     (config="fast"); any other key is a field of the planner's `config` dataclass, dotted for nested ones
     (steer.turn_time=0.3), replaced before the planner is built again. Every value is checked against the
     constructor parameter's or the field's type annotation first (`check_type`): ConfigError naming the key."""
-    planner = make_planner(name)
     factory = planner_factory(name)  # the class, or the function make_planner calls (crowdfm's variants)
+    try:
+        planner = make_planner(name)
+    except ConfigError:  # not buildable with its defaults (drl-vo when the package ships no policy)
+        if not overrides or not hasattr(factory, "config_type"):
+            raise
+        planner = None
     takes = {k for k, p in inspect.signature(factory).parameters.items()
              if p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)}
     direct = {k: v for k, v in overrides.items() if k in takes}
@@ -134,7 +145,8 @@ def build_planner(name: str, overrides: dict) -> Planner:
         planner = make_planner(name, **direct)
     if not fields_:
         return planner
-    return make_planner(name, **{**direct, "config": _replace_fields(getattr(planner, "config", None), fields_)})
+    config = factory.config_type() if planner is None else getattr(planner, "config", None)
+    return make_planner(name, **{**direct, "config": _replace_fields(config, fields_)})
 
 
 def _hints(obj) -> dict:
@@ -296,9 +308,12 @@ def simulate_episode(world, planner: Planner, seed: int) -> Trace:
     global_path = np.array(world.global_path, np.float64)  # (L, 2) at t = 0; the world may re-plan later
     log = PlanLog()
     outcome = None
+    sense = getattr(planner, "sense", None)  # a planner that reads the raw sensors (crowdfm.sensors)
     while outcome is None:
         pose, t = world.robot.pose.copy(), world.time
         t0 = time.perf_counter()
+        if sense is not None:
+            sense(world.raw_sensors())
         plan = planner.plan(obs)
         log.add(t, pose, plan, (time.perf_counter() - t0) * 1e3)
         obs, outcome = world.step(*controller.command(plan))

@@ -7,7 +7,13 @@
 A planner returns a ``Plan``: the chosen trajectory as Bernstein coefficients (ego frame) and its waypoints,
 optionally the candidate set with their costs, a `safe` flag (False when no candidate was collision-free: the
 controller then brakes), optionally a direct command (v, omega) for planners that choose velocities (DWA,
-ORCA, SFM), and per-stage timings in milliseconds.
+ORCA, SFM, DRL-VO: the controller then applies it), and per-stage timings in milliseconds.
+
+Two optional parts of the protocol, for planners that need them (DRL-VO):
+- `sense(sensors: crowdfm.sensors.RawSensors)`: the raw sensor frame (the full LiDAR scan, every tracked person,
+  the global path), which the closed-loop runner passes before each `plan` call;
+- a float class attribute `control_dt`: the planner's own control period in seconds (the runner steps the world
+  at that period instead of WorldConfig's 0.1 s).
 """
 
 from __future__ import annotations
@@ -69,6 +75,7 @@ _LAZY: dict[str, str] = {
     "cfm-noguide": "crowdfm.planning.crowdfm_planner",
     "crowdfm": "crowdfm.planning.crowdfm_planner",
     "crowdfm-cost": "crowdfm.planning.crowdfm_planner",
+    "drl-vo": "crowdfm.planning.drl_vo",
 }
 
 

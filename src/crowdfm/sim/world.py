@@ -24,6 +24,7 @@ from crowdfm.sim.global_path import GlobalPlanner, OccupancyGrid, subgoal_on_pat
 from crowdfm.sim.lidar import Lidar, LidarConfig
 from crowdfm.sim.perception import TrackerConfig, downsample_points, track_pedestrians, world_to_ego
 from crowdfm.robot import RobotSpec
+from crowdfm.sensors import RawSensors
 from crowdfm.sim.robot import Robot
 from crowdfm.sim.scenario import Scenario
 
@@ -103,6 +104,8 @@ class World:
         self.time = 0.0
         self.outcome: str | None = None
         self.crowd: Crowd | None = None
+        self.last_ranges: np.ndarray | None = None
+        """(beams,) the LiDAR scan of the last `observe()`"""
 
     # ------------------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> Observation:
@@ -175,6 +178,7 @@ class World:
         centres = crowd.positions[crowd.valid]
         radii = np.full(len(centres), cfg.ped_body_radius)
         ranges = self.lidar.scan(pose, self.scenario.walls, centres, radii, rng=self._lidar_rng)
+        self.last_ranges = ranges  # (beams,) for raw_sensors()
         points, points_mask = downsample_points(self.lidar.points(ranges), voxel=cfg.voxel, num_points=cfg.num_points)
         peds, peds_mask = track_pedestrians(pose, crowd.positions, crowd.velocities, crowd.valid, cfg.tracker,
                                             self._track_rng)
@@ -197,5 +201,17 @@ class World:
             velocity=np.array([self.robot.v, 0.0]),
             acceleration=np.array([self.robot.accel, self.robot.v * self.robot.omega]),
         )
+
+    def raw_sensors(self) -> RawSensors:
+        """The sensor frame behind the last `observe()` (`crowdfm.sensors`): its LiDAR scan, every valid
+        pedestrian (ground truth, as DRL-VO's training used) and the global path, in the ego frame."""
+        if self.crowd is None:
+            raise CrowdFMError("World.raw_sensors called before World.reset")
+        pose, crowd, lidar = self.robot.pose, self.crowd, self.lidar
+        rot = np.array([[np.cos(pose[2]), -np.sin(pose[2])], [np.sin(pose[2]), np.cos(pose[2])]])
+        people = np.concatenate([(crowd.positions[crowd.valid] - pose[:2]) @ rot, crowd.velocities[crowd.valid] @ rot],
+                                axis=1)  # (P, 4) ego frame
+        return RawSensors(ranges=self.last_ranges.copy(), angle_min=lidar.start, angle_increment=lidar.step,
+                          range_max=lidar.config.range, people=people, path=world_to_ego(pose, self.global_path))
 
 
