@@ -44,8 +44,23 @@ CONTROLLER = Controller()
 def planner(name: str):
     """The planner `name`, built once per test session."""
     if name not in _CACHE:
-        _CACHE[name] = make_planner(name)
+        _CACHE[name] = make_planner(name, **_untrained_policy(name))
     return _CACHE[name]
+
+
+def _untrained_policy(name: str) -> dict:
+    """drl-vo while the package ships no trained policy: an untrained one (the protocol is fuzzed, not the skill)."""
+    if name != "drl-vo":
+        return {}
+    import tempfile
+
+    from crowdfm.models.drl_vo import DrlVoActor, save_actor
+    from crowdfm.planning.drl_vo import DrlVoConfig, shipped_weights
+
+    if (shipped_weights() / "model.safetensors").is_file():
+        return {}
+    torch.manual_seed(0)
+    return {"config": DrlVoConfig(checkpoint=str(save_actor(DrlVoActor().eval(), tempfile.mkdtemp(prefix="drl_vo_"))))}
 
 
 @pytest.fixture(scope="module", autouse=True)

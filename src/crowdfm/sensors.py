@@ -58,7 +58,7 @@ class RawSensors:
         object.__setattr__(self, "path", path)
 
     @classmethod
-    def from_observation(cls, obs: Observation, beams: int = 1080, range_max: float = 10.0) -> "RawSensors":
+    def from_observation(cls, obs: Observation, beams: int = 1080, range_max: float = 10.0) -> RawSensors:
         """An approximate frame from an `Observation`: a full-circle scan of `beams` beams in which each beam
         reads the nearest of the observation's points inside its angular cell (range_max elsewhere), the
         observation's tracks as the people, and the straight path from the robot to its subgoal."""

@@ -7,7 +7,15 @@ import pytest
 import torch
 
 from crowdfm.errors import CheckpointError, ConfigError
-from crowdfm.models.drl_vo import DrlVoActor, DrlVoNetConfig, FullCNN, SmallCNN, load_actor, save_actor, split_observation
+from crowdfm.models.drl_vo import (
+    DrlVoActor,
+    DrlVoNetConfig,
+    FullCNN,
+    SmallCNN,
+    load_actor,
+    save_actor,
+    split_observation,
+)
 
 
 def test_the_grid_stacks_scan_first_then_the_two_pedestrian_channels():

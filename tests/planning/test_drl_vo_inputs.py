@@ -24,7 +24,7 @@ from crowdfm.planning.drl_vo_inputs import (
 from crowdfm.sensors import RawSensors
 from crowdfm.sim.lidar import Lidar, LidarConfig
 
-HOKUYO = dict(angle_min=-3 * np.pi / 4, angle_increment=np.pi / 720)
+HOKUYO = {"angle_min": -3 * np.pi / 4, "angle_increment": np.pi / 720}
 """DRL-VO's scanner: 1080 beams over 270 degrees, 0.25 degrees apart"""
 
 

@@ -26,7 +26,7 @@ def test_reset_gives_the_observation_and_a_start_and_goal_4_to_7_m_apart(env):
 def test_step_reward_is_the_sum_of_its_terms_and_the_world_moves_at_20_hz(env):
     env.reset(seed=4)
     t0 = env.world.time
-    x, r, terminated, truncated, info = env.step(np.array([1.0, 0.0]))
+    _, r, _, truncated, info = env.step(np.array([1.0, 0.0]))
     assert env.world.time - t0 == pytest.approx(0.05)
     assert set(info["reward_terms"]) == {"goal", "collision", "rotation", "vo"}
     assert r == pytest.approx(sum(info["reward_terms"].values()))
@@ -38,7 +38,7 @@ def test_the_action_maps_to_drl_vo_s_command_through_the_controller():
     env.reset(seed=5)
     speeds = []
     for _ in range(15):  # full speed ahead: v -> 0.5 m/s within the acceleration limit (1 m/s^2)
-        *_, terminated, _, info = env.step(np.array([1.0, 0.0]))
+        *_, terminated, _, _ = env.step(np.array([1.0, 0.0]))
         speeds.append((env.world.robot.v, env.controller.last_reason))
         if terminated:
             break
@@ -89,7 +89,7 @@ def test_the_env_runs_vectorised_over_processes():
         vec.seed(0)
         obs = vec.reset()
         assert obs.shape == (2, OBS_SIZE)
-        obs, rewards, dones, infos = vec.step(np.zeros((2, 2), np.float32))
+        obs, rewards, _, infos = vec.step(np.zeros((2, 2), np.float32))
         assert obs.shape == (2, OBS_SIZE) and rewards.shape == (2,) and len(infos) == 2
     finally:
         vec.close()

@@ -28,7 +28,14 @@ import torch
 from torch import nn
 
 from crowdfm.errors import ConfigError
-from crowdfm.models.checkpoint import CONFIG_FILE, HASH_KEY, build_config, load_weights, read_checkpoint_json, save_weights
+from crowdfm.models.checkpoint import (
+    CONFIG_FILE,
+    HASH_KEY,
+    build_config,
+    load_weights,
+    read_checkpoint_json,
+    save_weights,
+)
 
 OBS_SIZE = 19202
 PED_SIZE = 12800

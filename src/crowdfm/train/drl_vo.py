@@ -94,9 +94,9 @@ def extractor_class():
 
 def policy_kwargs(extractor: str) -> dict:
     net = DrlVoNetConfig(extractor=extractor)
-    return dict(features_extractor_class=extractor_class(),
-                features_extractor_kwargs=dict(extractor=extractor, features_dim=net.features_dim),
-                net_arch=dict(pi=list(net.pi), vf=list(net.vf)))
+    return {"features_extractor_class": extractor_class(),
+            "features_extractor_kwargs": {"extractor": extractor, "features_dim": net.features_dim},
+            "net_arch": {"pi": list(net.pi), "vf": list(net.vf)}}
 
 
 def _make_env(scenario: str, agents: int, max_speed: float, torch_threads: int):

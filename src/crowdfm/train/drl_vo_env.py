@@ -28,6 +28,7 @@ Vectorised over processes with stable-baselines3's SubprocVecEnv or gymnasium's 
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -56,11 +57,11 @@ OBS_BOUND = 1e3
 
 
 class DrlVoEnv(gym.Env):
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, scenario: str | Scenario = "lobby_35", agents: int | None = 34, scenario_dir: str | None = None,
                  goal_distance: tuple[float, float] = (4.2, 7.0), max_steps: int = rw.MAX_STEPS,
-                 max_speed: float = 0.5, omega_max: float = 2.0, robot: RobotSpec = RobotSpec()):
+                 max_speed: float = 0.5, omega_max: float = 2.0, robot: RobotSpec | None = None):
         if not isinstance(scenario, Scenario):
             scenario = load_scenario(scenario, scenario_dir=scenario_dir, agents=agents)
         lo, hi = goal_distance
@@ -72,6 +73,7 @@ class DrlVoEnv(gym.Env):
         self.goal_distance = (float(lo), float(hi))
         self.max_steps = max_steps
         self.max_speed, self.omega_max = float(max_speed), float(omega_max)
+        robot = robot or RobotSpec()
         base = WorldConfig()
         config = WorldConfig(control_dt=CONTROL_DT, substeps=max(1, round(CONTROL_DT / base.dt)),
                              goal_radius=rw.GOAL_RADIUS, time_limit=(max_steps + 10) * CONTROL_DT, robot=robot)
