@@ -22,8 +22,9 @@ def test_paper_suite_resolves_to_the_paper_tables():
     tables = {t.name: t for t in B.resolve(B.SUITES["paper"], "suite paper")}
     assert list(tables) == ["table1", "agents45", "cfm_vs_drlvo", "guidance", "selector"]
     registered = available_planners()
+    runnable = {name for name in registered if not B.unavailable(name, {})}  # drl-vo needs a shipped policy
     t1 = tables["table1"]
-    assert {c.planner for c in t1.cells} == set(registered)
+    assert {c.planner for c in t1.cells} == runnable
     assert {c.world for c in t1.cells} == {"cumberland_35", "lobby_35", "freiburg_35"}
     assert all(c.episodes == 100 and c.seed == 1000 and c.agents is None and c.crowd == "pedsim" for c in t1.cells)
     assert {(c.world, c.agents) for c in tables["agents45"].cells} == {("cumberland_35", 45), ("freiburg_35", 45)}
@@ -33,8 +34,10 @@ def test_paper_suite_resolves_to_the_paper_tables():
     assert all(c.config == {"steps": 5} for c in guidance.cells) and guidance.reference == "cfm[steps=5]"
     assert {c.planner for c in tables["selector"].cells} == {"crowdfm", "crowdfm-cost"}
     drl = tables["cfm_vs_drlvo"]
-    if "drl-vo" not in registered:  # skipped with a note until the baseline lands
+    if "drl-vo" not in runnable:  # skipped with a note until the baseline (and its policy) lands
         assert {c.planner for c in drl.cells} == {"cfm"} and "drl-vo" in drl.notes[0] and "skipped" in drl.notes[0]
+    else:
+        assert {c.planner for c in drl.cells} == {"cfm", "drl-vo"}
     # the selector table's cells and cfm's are Table I's: run once
     cells = B.unique_cells(list(tables.values()))
     assert len(cells) == len(t1.cells) + len(tables["agents45"].cells) + len(guidance.cells)
@@ -308,3 +311,15 @@ def test_ray_option_without_ray_installed_is_a_named_error(tmp_path, monkeypatch
         make_executor(2, ray="local")
     with pytest.raises(ConfigError, match="ray must be 'local' or a Ray cluster address"):
         B.bench(out=str(tmp_path / "r"), suite="smoke-one", ray=" ")
+
+
+def test_a_planner_that_cannot_run_by_default_is_skipped_with_a_note_unless_its_config_names_a_checkpoint():
+    sweep = {"planners": ["goal", "drl-vo", {"planner": "drl-vo", "label": "drl-vo-mine", "config": {"checkpoint": "p"}}],
+             "worlds": ["corridor"], "reference": "goal"}
+    (table,) = B.resolve(sweep, "x")
+    labels = {c.label for c in table.cells}
+    if B.unavailable("drl-vo", {}):
+        assert labels == {"goal", "drl-vo-mine"}
+        assert any("drl-vo" in n and "train-drl-vo" in n and "skipped" in n for n in table.notes)
+    else:
+        assert labels == {"goal", "drl-vo", "drl-vo-mine"}

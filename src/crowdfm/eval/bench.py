@@ -191,6 +191,15 @@ def load_sweep(path: str) -> dict:
     return data
 
 
+def unavailable(planner: str, config: dict) -> str | None:
+    """Why `planner` cannot run with these config overrides (a planner class's `unavailable()`, e.g. drl-vo
+    before the package ships a policy, unless the overrides name a `checkpoint`), or None."""
+    from crowdfm.planning.base import planner_factory
+
+    check = getattr(planner_factory(planner), "unavailable", None)
+    return None if check is None or "checkpoint" in config else check()
+
+
 def resolve(sweep: dict, where: str = "sweep", episodes: int | None = None, seed: int | None = None,
             time_limit: float | None = None) -> list[Table]:
     """The tables of a sweep dict (a suite's or a file's), every cell spelled out; ConfigError naming the key.
@@ -251,6 +260,10 @@ def resolve(sweep: dict, where: str = "sweep", episodes: int | None = None, seed
             if entry["planner"] not in registered:
                 notes.append(f"{entry['planner']}: not a registered planner in this crowdfm; skipped "
                              f"(registered: {', '.join(registered)})")
+                continue
+            reason = unavailable(entry["planner"], entry.get("config") or {})
+            if reason:
+                notes.append(f"{entry['planner']}: {reason}; skipped")
                 continue
             for s in settings:
                 config = {**_frozen(entry.get("config") or {}), **_frozen(s)}

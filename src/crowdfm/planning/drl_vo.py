@@ -109,6 +109,14 @@ class DrlVoPlanner:
     control_dt = CONTROL_DT
     """the runner steps the world at this period for this planner (DRL-VO runs at 20 Hz)"""
 
+    @staticmethod
+    def unavailable() -> str | None:
+        """Why the planner cannot be built with its defaults (no shipped policy), or None; the benchmark skips it
+        with this note unless its config names a checkpoint."""
+        if (shipped_weights() / "model.safetensors").is_file():
+            return None
+        return "the package ships no DRL-VO policy yet (train one with `crowdfm train-drl-vo`, then checkpoint=DIR/policy)"
+
     def __init__(self, config: DrlVoConfig | None = None, basis: BernsteinBasis | None = None):
         from crowdfm.models.drl_vo import load_actor
 
