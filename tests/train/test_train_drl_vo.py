@@ -45,3 +45,12 @@ def test_tiny_training_exports_resumes_and_refuses_a_changed_config(tmp_path):
     DrlVoPlanner(DrlVoConfig(checkpoint=str(out / "policy")))  # the export loads as the planner
     with pytest.raises(ConfigError, match="lr"):
         train_drl_vo(str(out), steps=192, lr=5e-5, **TINY)
+
+
+def test_a_damaged_train_json_is_a_one_line_error(tmp_path):
+    from crowdfm.errors import DataError
+    from crowdfm.train.drl_vo import train_drl_vo
+
+    (tmp_path / "train.json").write_text("{not json")
+    with pytest.raises(DataError, match="train.json"):
+        train_drl_vo(str(tmp_path), steps=16, **TINY)

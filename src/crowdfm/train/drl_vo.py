@@ -28,7 +28,7 @@ from typing import Literal
 
 import numpy as np
 
-from crowdfm.errors import ConfigError
+from crowdfm.errors import ConfigError, DataError
 from crowdfm.io import atomic_write, ensure_output_dir, write_json_atomic
 from crowdfm.models.drl_vo import DrlVoActor, DrlVoNetConfig, make_extractor, save_actor
 from crowdfm.threads import check_threads
@@ -313,7 +313,12 @@ def train_drl_vo(
     saved = folder / "train.json"
     record = dataclasses.asdict(config)
     if saved.exists() and resume:
-        old = json.loads(saved.read_text())
+        try:
+            old = json.loads(saved.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise DataError(f"{saved} is unreadable ({e}); delete it to start over, or use another --out") from None
+        if not isinstance(old, dict):
+            raise DataError(f"{saved} must hold a JSON object, got {type(old).__name__}; delete it or use another --out")
         for key, value in record.items():
             if old.get(key) != value:
                 raise ConfigError(f"{saved} was written for {key}={old.get(key)!r}, this run has {key}={value!r}; "
