@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from crowdfm.errors import CheckpointError, ConfigError, CrowdFMError, DataError
+from crowdfm.errors import ConfigError, CrowdFMError, DataError
 from crowdfm.eval import bench as B
 from crowdfm.eval.stats import mcnemar_exact, wilson_interval
 from crowdfm.eval.trace import Trace
@@ -22,8 +22,9 @@ def test_paper_suite_resolves_to_the_paper_tables():
     tables = {t.name: t for t in B.resolve(B.SUITES["paper"], "suite paper")}
     assert list(tables) == ["table1", "agents45", "cfm_vs_drlvo", "guidance", "selector"]
     registered = available_planners()
+    runnable = {name for name in registered if not B.unavailable(name, {})}  # drl-vo needs a shipped policy
     t1 = tables["table1"]
-    assert {c.planner for c in t1.cells} == set(registered)
+    assert {c.planner for c in t1.cells} == runnable
     assert {c.world for c in t1.cells} == {"cumberland_35", "lobby_35", "freiburg_35"}
     assert all(c.episodes == 100 and c.seed == 1000 and c.agents is None and c.crowd == "pedsim" for c in t1.cells)
     assert {(c.world, c.agents) for c in tables["agents45"].cells} == {("cumberland_35", 45), ("freiburg_35", 45)}
@@ -33,8 +34,10 @@ def test_paper_suite_resolves_to_the_paper_tables():
     assert all(c.config == {"steps": 5} for c in guidance.cells) and guidance.reference == "cfm[steps=5]"
     assert {c.planner for c in tables["selector"].cells} == {"crowdfm", "crowdfm-cost"}
     drl = tables["cfm_vs_drlvo"]
-    if "drl-vo" not in registered:  # skipped with a note until the baseline lands
+    if "drl-vo" not in runnable:  # skipped with a note until the baseline (and its policy) lands
         assert {c.planner for c in drl.cells} == {"cfm"} and "drl-vo" in drl.notes[0] and "skipped" in drl.notes[0]
+    else:
+        assert {c.planner for c in drl.cells} == {"cfm", "drl-vo"}
     # the selector table's cells and cfm's are Table I's: run once
     cells = B.unique_cells(list(tables.values()))
     assert len(cells) == len(t1.cells) + len(tables["agents45"].cells) + len(guidance.cells)
@@ -310,18 +313,16 @@ def test_ray_option_without_ray_installed_is_a_named_error(tmp_path, monkeypatch
         B.bench(out=str(tmp_path / "r"), suite="smoke-one", ray=" ")
 
 
-def test_all_planners_skips_a_learned_one_without_weights_with_a_note(monkeypatch):
-    from crowdfm.planning import base
-
-    def no_weights(**kw):
-        raise CheckpointError("the package ships no weights for this one")
-
-    monkeypatch.setitem(base._REGISTRY, "needs-weights", no_weights)
-    (table,) = B.resolve({"episodes": 2, "planners": "all", "worlds": ["corridor"], "reference": "goal"}, "t")
+@pytest.mark.parametrize("name,trains", [("drl-vo", "train-drl-vo"), ("crowdsurfer", "train-crowdsurfer")])
+def test_a_planner_that_cannot_run_by_default_is_skipped_with_a_note_unless_its_config_names_a_checkpoint(name, trains):
+    sweep = {"planners": ["goal", name, {"planner": name, "label": f"{name}-mine", "config": {"checkpoint": "p"}}],
+             "worlds": ["corridor"], "reference": "goal"}
+    (table,) = B.resolve(sweep, "x")
     labels = {c.label for c in table.cells}
-    assert "needs-weights" not in labels and {"goal", "dwa", "crowdfm"} <= labels
-    assert any(n.startswith("needs-weights: skipped: the package ships no weights") for n in table.notes)
-    # named explicitly it is kept (and its error comes when its episodes run): only "all" skips
-    (named,) = B.resolve({"episodes": 2, "planners": ["needs-weights"], "worlds": ["corridor"],
-                          "reference": "needs-weights"}, "t")
-    assert [c.label for c in named.cells] == ["needs-weights"]
+    if B.unavailable(name, {}):
+        assert labels == {"goal", f"{name}-mine"}
+        assert any(name in n and trains in n and "skipped" in n for n in table.notes)
+        (every,) = B.resolve({"planners": "all", "worlds": ["corridor"], "reference": "goal"}, "x")
+        assert name not in {c.label for c in every.cells} and "crowdfm" in {c.label for c in every.cells}
+    else:
+        assert labels == {"goal", name, f"{name}-mine"}

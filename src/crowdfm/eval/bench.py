@@ -158,19 +158,6 @@ def _frozen(value):
     return value
 
 
-def _missing_weights(name: str) -> str | None:
-    """Why planner `name` cannot be built with its defaults here (a learned planner whose weights are not shipped
-    or trained), or None when it can."""
-    from crowdfm.errors import CheckpointError
-    from crowdfm.planning.base import make_planner
-
-    try:
-        make_planner(name)
-    except CheckpointError as e:
-        return str(e)
-    return None
-
-
 def _label(planner: str, config: dict) -> str:
     if not config:
         return planner
@@ -202,6 +189,15 @@ def load_sweep(path: str) -> dict:
     if not isinstance(data, dict):
         raise DataError(f"sweep file {path} must hold a mapping (keys {', '.join(_TOP_KEYS)}), got {type(data).__name__}")
     return data
+
+
+def unavailable(planner: str, config: dict) -> str | None:
+    """Why `planner` cannot run with these config overrides (a planner class's `unavailable()`, e.g. drl-vo
+    before the package ships a policy, unless the overrides name a `checkpoint`), or None."""
+    from crowdfm.planning.base import planner_factory
+
+    check = getattr(planner_factory(planner), "unavailable", None)
+    return None if check is None or "checkpoint" in config else check()
 
 
 def resolve(sweep: dict, where: str = "sweep", episodes: int | None = None, seed: int | None = None,
@@ -252,14 +248,8 @@ def resolve(sweep: dict, where: str = "sweep", episodes: int | None = None, seed
         settings = _list(t.get("settings", [{}]), f"{at}: settings", dict)
         notes: list[str] = []
         planners = t.get("planners")
-        if planners == "all":  # every registered planner that can be built here (a learned one needs weights)
-            planners = []
-            for name in registered:
-                missing = _missing_weights(name)
-                if missing:
-                    notes.append(f"{name}: skipped: {missing}")
-                else:
-                    planners.append(name)
+        if planners == "all":
+            planners = list(registered)
         entries = _list(planners, f"{at}: planners", (str, dict))
         rows = []
         for entry in entries:
@@ -271,6 +261,10 @@ def resolve(sweep: dict, where: str = "sweep", episodes: int | None = None, seed
             if entry["planner"] not in registered:
                 notes.append(f"{entry['planner']}: not a registered planner in this crowdfm; skipped "
                              f"(registered: {', '.join(registered)})")
+                continue
+            reason = unavailable(entry["planner"], entry.get("config") or {})
+            if reason:
+                notes.append(f"{entry['planner']}: {reason}; skipped")
                 continue
             for s in settings:
                 config = {**_frozen(entry.get("config") or {}), **_frozen(s)}

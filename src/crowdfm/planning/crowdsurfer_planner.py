@@ -195,4 +195,13 @@ def crowdsurfer(config: CrowdSurferConfig | None = None, **overrides) -> CrowdSu
     return CrowdSurferPlanner(replace(config or CrowdSurferConfig(), **overrides))
 
 
-crowdsurfer.default_config = CrowdSurferConfig  # the runner overrides fields of it without building the default planner
+def _unavailable() -> str | None:
+    """Why `crowdsurfer` cannot be built with its defaults (no shipped weights), or None; the benchmark skips it
+    with this note unless its config names a checkpoint."""
+    if (SHIPPED_CROWDSURFER / "model.safetensors").exists():
+        return None
+    return "the package ships no CrowdSurfer weights yet (train them with `crowdfm train-crowdsurfer`, then checkpoint=DIR)"
+
+
+crowdsurfer.config_type = CrowdSurferConfig  # the runner overrides fields of it when the default cannot be built
+crowdsurfer.unavailable = _unavailable
