@@ -1,7 +1,14 @@
-"""Suite-wide setting: CROWDFM_TEST_THREADS=N runs torch at N intra-op threads (`.ci/run` runs the suite at 1
-and at 2, so that no test depends on the thread count)."""
+"""Suite-wide settings: CROWDFM_TEST_THREADS=N runs torch at N intra-op threads (`.ci/run` runs the suite at 1
+and at 2, so that no test depends on the thread count); HYPOTHESIS_PROFILE=ci (set by `.ci/run`) makes the
+property tests draw the same examples on every run, so that a CI result depends on the code only (run without it
+locally to explore new examples; a failure found there becomes an @example)."""
 
 import os
+
+from hypothesis import settings
+
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 _threads = os.environ.get("CROWDFM_TEST_THREADS")
 if _threads:

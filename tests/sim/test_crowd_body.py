@@ -5,7 +5,7 @@ import numpy as np
 
 from crowdfm.robot import RobotSpec
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from crowdfm.errors import ConfigError
@@ -151,14 +151,17 @@ def test_body_force_is_finite_bounded_and_zero_beyond_its_range():
 
 @settings(max_examples=200, deadline=None)
 @given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-2, 2), st.floats(-2, 2))
+@example(0.0, 0.0, 0.0, 2.240874888738773e-160)  # the robot 2e-160 m from the pedestrian
 def test_body_force_points_away_from_the_robot(px, py, rx, ry):
     p, robot = np.array([[px, py]]), np.array([rx, ry])
     f = robot_body_forces(p, robot, BODY)[0]
     away = p[0] - robot
     assert np.all(np.isfinite(f))
     if np.linalg.norm(f) > 0:
-        d = np.linalg.norm(away)
-        assert f @ away / (np.linalg.norm(f) * d) > 1 - 1e-9  # parallel to p - robot, not against it
+        # parallel to p - robot, not against it; both scaled to a largest component of 1 first, so that the check
+        # itself does not underflow when the robot is within 1e-155 m of the pedestrian (|away|^2 is subnormal)
+        a, g = away / np.abs(away).max(), f / np.abs(f).max()
+        assert g @ a / (np.linalg.norm(g) * np.linalg.norm(a)) > 1 - 1e-9
 
 
 def test_config_validation_names_field_and_value():
