@@ -12,7 +12,7 @@ import pytest
 
 from conftest import Processes, requires_ros
 
-pytestmark = [requires_ros, pytest.mark.timeout(90)]
+pytestmark = [requires_ros, pytest.mark.timeout(180)]  # a hang guard: loaded CI machines start processes slowly
 
 SCENARIO, AGENTS, SEED, PLANNER = "corridor", 4, 1, "orca"
 
@@ -119,7 +119,7 @@ def test_episode_reaches_goal_at_10hz_like_crowdfm_run(ros):
     rec = Recorder()
     try:
         sim, node = _run(procs, planner=PLANNER, agents=AGENTS, seed=SEED)
-        rec.wait(lambda r: r.outcome and r.outcome[-1] != "running", 60,
+        rec.wait(lambda r: r.outcome and r.outcome[-1] != "running", 120,
                  f"the episode's outcome\n{procs.log('sim')[-2000:]}\n{procs.log('node')[-2000:]}")
         time.sleep(0.3)
     finally:

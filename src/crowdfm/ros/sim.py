@@ -270,6 +270,8 @@ class RosSim:
                 break
         if not self.exit_on_end:
             rospy.spin()
+        else:  # rospy sends on its own threads: let the final state and the outcome reach the subscribers first
+            time.sleep(1.0)
         return outcome
 
 
