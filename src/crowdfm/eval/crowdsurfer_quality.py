@@ -18,7 +18,6 @@ The tables print; `out/crowdsurfer_quality.json` holds them with the settings an
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 from pathlib import Path
@@ -31,7 +30,7 @@ from crowdfm.data.history import load_split
 from crowdfm.data.store import OBSERVATION_FIELDS
 from crowdfm.errors import ConfigError
 from crowdfm.eval.flow_quality import METRICS, _sample_seed, candidate_metrics
-from crowdfm.io import atomic_write
+from crowdfm.io import write_json_atomic
 from crowdfm.observation import Observation
 from crowdfm.planning.crowdfm_planner import project_candidates
 from crowdfm.planning.crowdsurfer_planner import (
@@ -127,7 +126,7 @@ def eval_crowdsurfer(
     print(format_tables(result))
     if out is not None:
         path = Path(out) / "crowdsurfer_quality.json"
-        atomic_write(path, lambda p: p.write_text(json.dumps(result, indent=1) + "\n"))
+        write_json_atomic(path, result)
         print(f"wrote {path}")
     return result
 

@@ -25,7 +25,6 @@ The table shows the means over samples; `out/flow_quality.json` holds them with 
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 from dataclasses import asdict
@@ -38,7 +37,7 @@ from tqdm import tqdm
 from crowdfm.data.dataset import ExpertDataset
 from crowdfm.data.store import OBSERVATION_FIELDS
 from crowdfm.errors import ConfigError, DataError
-from crowdfm.io import atomic_write
+from crowdfm.io import write_json_atomic
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
@@ -156,7 +155,7 @@ def eval_flow(
     print(format_table(result))
     if out is not None:
         path = Path(out) / "flow_quality.json"
-        atomic_write(path, lambda p: p.write_text(json.dumps(result, indent=1) + "\n"))
+        write_json_atomic(path, result)
         print(f"wrote {path}")
     return result
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from crowdfm.errors import ConfigError
 from crowdfm.observation import Observation
-from crowdfm.sim.perception import TrackerConfig, track_pedestrians
+from crowdfm.sim.perception import track_pedestrians
 
 
 STEP_DT = 0.05
@@ -71,6 +71,5 @@ def foresight_observation(world, obs: Observation, horizon: float, sample_dt: fl
     velocities = future_velocities(world, horizon, sample_dt)
     crowd = world.crowd
     tracker = dataclasses.replace(world.config.tracker, position_noise=0.0, velocity_noise=0.0, dropout=0.0)
-    assert isinstance(tracker, TrackerConfig)
     peds, mask = track_pedestrians(world.robot.pose, crowd.positions, velocities, crowd.valid, tracker)
     return dataclasses.replace(obs, peds=peds.astype(np.asarray(obs.peds).dtype), peds_mask=mask)
