@@ -85,7 +85,7 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path, monkeypatch):
 
     real_save = train_module.save_model
 
-    def killed(model, directory):  # dies right after the first training state is on disk
+    def killed(model, directory, meta=None):  # dies right after the first training state is on disk
         raise KeyboardInterrupt
 
     monkeypatch.setattr(train_module, "save_model", killed)
@@ -112,6 +112,35 @@ def test_train_flow_entry_point_writes_outputs(tmp_path):
         assert torch.equal(value, loaded.state_dict()[name])
     assert loaded.normalizer.xi_std[0, 1] > 0.01  # fitted from the training split, not the identity
     assert (tmp_path / "loss.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_fine_tuning_starts_from_the_given_checkpoint_and_keeps_its_normaliser(tmp_path):
+    from crowdfm.errors import CheckpointError
+    from crowdfm.models.checkpoint import HASH_KEY
+
+    base = TrainFlowConfig(steps=6, batch_size=8, optim=OptimizerConfig(warmup=2), val_every=3, ckpt_every=6,
+                           progress=False, model=TINY)
+    start = fit_flow(TwoTargets(6), None, tmp_path / "start", base)
+    # other data (goals swapped, so a refitted normaliser would differ); a learning rate that barely moves weights
+    tune = TrainFlowConfig(steps=2, batch_size=8, optim=OptimizerConfig(lr=1e-9, warmup=1), val_every=2, ckpt_every=2,
+                           progress=False, ema=False, init=str(tmp_path / "start"))
+    tuned = fit_flow(TwoTargets(6, seed=5), None, tmp_path / "tuned", tune)
+    assert tune.model == TINY  # the architecture came from the checkpoint
+    for name, value in start.model.state_dict().items():
+        if name.startswith("normalizer."):
+            assert torch.equal(value, tuned.model.state_dict()[name]), name
+        else:
+            assert torch.allclose(value, tuned.model.state_dict()[name], atol=1e-6), name
+    saved = json.loads((tmp_path / "tuned" / "config.json").read_text())
+    start_hash = json.loads((tmp_path / "start" / "config.json").read_text())[HASH_KEY]
+    assert saved["meta"]["training"]["init_sha256"] == start_hash
+    assert saved["meta"]["training"]["steps"] == 2
+    with pytest.raises(CheckpointError, match="unet.channels"):  # model options that contradict the checkpoint
+        fit_flow(TwoTargets(6), None, tmp_path / "bad", TrainFlowConfig(
+            steps=1, progress=False, init=str(tmp_path / "start"),
+            model=FlowModelConfig(encoder=TINY.encoder, unet=UNetConfig(channels=(16,), time_dim=8))))
+    with pytest.raises(CheckpointError, match="holds no flow checkpoint"):
+        fit_flow(TwoTargets(6), None, tmp_path / "none", TrainFlowConfig(steps=1, progress=False, init=str(tmp_path / "missing")))
 
 
 def test_cli_signature_parses_and_config_validates():

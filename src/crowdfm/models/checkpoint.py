@@ -56,9 +56,11 @@ def save_weights(module: nn.Module, directory: str | os.PathLike, config: dict, 
     return directory
 
 
-def save_model(model: FlowModel, directory: str | os.PathLike) -> Path:
-    """Write `model.safetensors` and `config.json` into `directory`; returns the directory."""
-    return save_weights(model, directory, {"format": FORMAT, "config": model.config.to_dict()}, FORMAT)
+def save_model(model: FlowModel, directory: str | os.PathLike, meta: dict | None = None) -> Path:
+    """Write `model.safetensors` and `config.json` (the config and, when given, the JSON-serialisable `meta`:
+    how it was made) into `directory`; returns the directory."""
+    config = {"format": FORMAT, "config": model.config.to_dict(), **({"meta": meta} if meta else {})}
+    return save_weights(model, directory, config, FORMAT)
 
 
 def read_checkpoint_json(directory: str | os.PathLike, format: str, kind: str = "") -> dict:

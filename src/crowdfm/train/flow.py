@@ -66,6 +66,10 @@ class TrainFlowConfig:
     """show a tqdm progress bar"""
     model: FlowModelConfig = field(default_factory=FlowModelConfig)
     """the model to train"""
+    init: str | None = None
+    """a flow checkpoint folder whose weights and normaliser start the training (fine-tuning; "shipped": the
+    package's flow); its architecture is used, and `model` must be the default or equal to it. None: fresh
+    weights and a normaliser fitted on the training split"""
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "val_every", "val_samples", "ckpt_every", "norm_samples"):
@@ -107,6 +111,7 @@ def train_flow(
     resume: bool = True,
     progress: bool = True,
     model: FlowModelConfig = FlowModelConfig(),
+    init: str | None = None,
 ) -> TrainResult:
     """Train the flow model on an expert dataset and export it to `out`.
 
@@ -127,11 +132,13 @@ def train_flow(
         resume: continue from out/training_state.pt when it exists.
         progress: show a progress bar.
         model: the model architecture.
+        init: fine-tune: a flow checkpoint folder (or "shipped") whose weights and normaliser start the training;
+            its architecture is used (the model options must be left at their defaults or equal it).
     """
     config = TrainFlowConfig(
         steps=steps, batch_size=batch_size, optim=OptimizerConfig(lr=lr, weight_decay=weight_decay, warmup=warmup), ema=ema,
         ema_decay=ema_decay, seed=seed, coupling=coupling, val_every=val_every, ckpt_every=ckpt_every,
-        progress=progress, model=copy.deepcopy(model),
+        progress=progress, model=copy.deepcopy(model), init=init,
     )
     train_set, val_set = _open_datasets(data)
     return fit_flow(train_set, val_set, out, config, resume=resume)
@@ -190,15 +197,54 @@ class EMA:
             avg.copy_(b)
 
 
+def initial_model(config: TrainFlowConfig) -> FlowModel:
+    """The model `config.init` names, to fine-tune; `config.model` becomes its architecture (CheckpointError
+    naming the field when `config.model` is set to something else)."""
+    from crowdfm.models.checkpoint import load_model
+
+    directory = _init_dir(config.init)
+    if not (directory / "config.json").is_file():
+        raise CheckpointError(f"init {config.init!r}: {directory} holds no flow checkpoint (config.json); give a "
+                              "folder written by train-flow, or \"shipped\"")
+    model = load_model(directory)
+    if config.model != FlowModelConfig():
+        check_config(config.model, model.config)
+    config.model = copy.deepcopy(model.config)
+    return model.train().requires_grad_(True)
+
+
+def training_meta(config: TrainFlowConfig) -> dict:
+    """How the exported model was made (written into its config.json as meta.training): the optimisation settings
+    and, for a fine-tuned model, the SHA-256 of the weights it started from."""
+    from dataclasses import asdict
+
+    meta = {k: v for k, v in asdict(config).items() if k not in ("model", "progress")}
+    if config.init is not None:
+        from crowdfm.models.checkpoint import FORMAT, HASH_KEY, read_checkpoint_json
+
+        directory = _init_dir(config.init)
+        meta["init_sha256"] = read_checkpoint_json(directory, FORMAT).get(HASH_KEY)
+    return meta
+
+
+def _init_dir(init: str) -> Path:
+    from crowdfm.paths import WEIGHTS_DIR
+
+    return WEIGHTS_DIR / "flow" if init == "shipped" else Path(init)
+
+
 # ---------------------------------------------------------------------------------------------- the loop
 def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike, config: TrainFlowConfig, resume: bool = True) -> TrainResult:
     """Train on `train_set`, validate on `val_set` (None: no validation), checkpoint into `out`."""
     out = Path(out)
     if len(train_set) == 0:
         raise DataError("the training split is empty")
-    with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG state left as it was
-        torch.manual_seed(config.seed)
-        model = FlowModel(config.model)
+    if config.init is not None:
+        model = initial_model(config)
+    else:
+        with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG state left as it was
+            torch.manual_seed(config.seed)
+            model = FlowModel(config.model)
     rng = np.random.default_rng(config.seed)
     noise = torch.Generator().manual_seed(config.seed)
     optimizer, schedule = make_optimizer(model.parameters(), config.optim, config.steps)
@@ -221,12 +267,15 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         noise.set_state(state["noise"])
         history, step = state["history"], state["step"]
     else:
-        fit_normalizer(model, train_set, config.norm_samples, np.random.default_rng([config.seed, 1]))
+        if config.init is None:  # a fine-tuned model keeps the normaliser it was trained with
+            fit_normalizer(model, train_set, config.norm_samples, np.random.default_rng([config.seed, 1]))
         if ema is not None:
             ema.update(model)
 
     def exported() -> FlowModel:
         return ema.model if ema is not None else model
+
+    meta = {"training": training_meta(config)}
 
     def checkpoint() -> None:
         save_training_state(out, {
@@ -235,7 +284,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
             "ema_updates": ema.updates if ema else 0, "rng": rng.bit_generator.state, "noise": noise.get_state(),
             "history": history, "step": step,
         })
-        save_model(exported(), out)
+        save_model(exported(), out, meta)
         atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))
         plot_flow_history(history, out / "loss.png")
 
@@ -261,7 +310,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         bar.set_postfix(loss=f"{history['train'][-1]:.4f}", val=f"{history['val'][-1][1]:.4f}" if history["val"] else "-")
     bar.close()
     if state is not None and state["step"] >= config.steps:
-        save_model(exported(), out)  # a finished run: make sure the export is there
+        save_model(exported(), out, meta)  # a finished run: make sure the export is there
     return TrainResult(exported().eval(), history, out)
 
 
