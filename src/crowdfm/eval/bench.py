@@ -43,11 +43,8 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
-import os
-import platform
 import re
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 
@@ -59,6 +56,7 @@ from crowdfm.eval.runner import CROWD_MODELS, PRELOAD, RunSpec, check_ray_option
 from crowdfm.eval.stats import mean_or_none, paired_mcnemar
 from crowdfm.io import ensure_output_dir, write_json_atomic
 from crowdfm.parallel import make_executor
+from crowdfm.provenance import load_average, machine
 from crowdfm.threads import DEFAULT_TORCH_THREADS, check_threads
 
 DEFAULT_EPISODES = 100
@@ -536,23 +534,6 @@ def plots(numbers: dict, folder: Path) -> list[Path]:
 
 
 # ------------------------------------------------------------------------------------------------ provenance
-def machine() -> dict:
-    """Where the numbers were made: platform, Python, CPU count, load average, crowdfm's git commit."""
-    try:
-        load = [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        load = None
-    commit = None
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "load_average": load, "crowdfm_commit": commit,
-            "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-
-
 def _provenance_line(command: str, m: dict) -> str:
     load = " ".join(str(x) for x in m["load_average"]) if m.get("load_average") else "-"
     return (f"Made by `{command}` on {m['platform']}, Python {m['python']}, {m['cpu_count']} CPUs, load average "
@@ -676,7 +657,7 @@ def bench(
             with make_executor(workers, ray, torch_threads, jobs=todo, preload=PRELOAD) as executor:
                 execute(folders, executor, bar)
         invocation["finished"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-        invocation["load_average_end"] = machine()["load_average"]
+        invocation["load_average_end"] = load_average()
         write_json_atomic(record_path, json.loads(json.dumps(record, default=list)), indent=1)
     print(write_tables(out_dir, tables, command, m))
     return 0

@@ -18,8 +18,6 @@ The tables print; `out/crowdsurfer_quality.json` holds them with the settings an
 
 from __future__ import annotations
 
-import os
-import platform
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +36,7 @@ from crowdfm.planning.crowdsurfer_planner import (
     CrowdSurferConfig,
     CrowdSurferPlanner,
 )
+from crowdfm.provenance import machine
 from crowdfm.train.crowdsurfer import ModeCodes, encode_modes, prior_nll, vqvae_metrics
 
 
@@ -120,8 +119,7 @@ def eval_crowdsurfer(
         "data": str(data), "checkpoints": dict(zip(labels, paths)), "split": "val", "samples": len(indices),
         "split_size": len(split), "modes": len(modes), "num_candidates": num_candidates, "seed": seed,
         "mode_radius": mode_radius, "models": models, "summary": summary,
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                    "threads": torch.get_num_threads()},
+        "machine": machine(),
     }
     print(format_tables(result))
     if out is not None:

@@ -25,8 +25,6 @@ The table shows the means over samples; `out/flow_quality.json` holds them with 
 
 from __future__ import annotations
 
-import os
-import platform
 from dataclasses import asdict
 from pathlib import Path
 
@@ -43,6 +41,7 @@ from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.planning.guidance import GuidanceConfig
 from crowdfm.planning.selection import CostFunction, Scene
+from crowdfm.provenance import machine
 from crowdfm.trajectory import DEFAULT_BASIS, greedy_modes, mean_waypoint_distance
 
 PIPELINES = {"no guidance": "cfm-noguide", "guidance": "cfm", "guidance + projection": "crowdfm-cost"}
@@ -149,8 +148,7 @@ def eval_flow(
         "split_size": len(dataset), "num_candidates": num_candidates, "steps": steps, "seed": seed,
         "guidance": {"scale": guidance_scale}, "safety": asdict(cost.safety), "mode_radius": mode_radius,
         "pipelines": PIPELINES, "summary": summary,
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                    "threads": torch.get_num_threads()},
+        "machine": machine(),
     }
     print(format_table(result))
     if out is not None:
