@@ -13,8 +13,6 @@ better estimate of the uncontended cost.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -22,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from crowdfm import provenance
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.baselines.dwa import DWAConfig
@@ -57,6 +56,7 @@ def time_planner(planner, observations: list[Observation]) -> dict:
 
 def main(observations: int = 200, seed: int = 0) -> None:
     """observations: plan() calls per planner; seed: seed of the random observations."""
+    machine = provenance.machine()
     rng = np.random.default_rng(seed)
     batch = [crowd_observation(rng) for _ in range(observations)]
     variants = {
@@ -69,9 +69,7 @@ def main(observations: int = 200, seed: int = 0) -> None:
     }
     rows = [{"planner": name, **time_planner(build(), batch)} for name, build in variants.items()]
     base = rows[0]["median_ms"]
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-               "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "load_average": os.getloadavg()}
+    machine["load_average_end"] = provenance.load_average()
     print(f"machine: {machine}")
     print(f"{observations} observations, 100 points, 10 pedestrians")
     print(f"{'planner':<10} {'median ms':>10} {'p90 ms':>8} {'min ms':>7} {'x goal':>7}")

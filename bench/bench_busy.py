@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -27,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crowdfm import provenance
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.controller import Controller
 from crowdfm.sim.scenario import load_scenario
@@ -81,11 +80,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     args = parser.parse_args()
     default_threads = torch.get_num_threads()
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_default_threads": default_threads,
-               "load_average_1min": os.getloadavg()[0]}
+    machine = provenance.machine()  # torch_threads: the default
     print(f"machine: {machine['platform']} | {machine['processor']} | {machine['cpu_count']} CPUs | torch "
-          f"{machine['torch']} (default {default_threads} threads) | load {machine['load_average_1min']:.1f} at start")
+          f"{machine['torch']} (default {default_threads} threads) | load {machine['load_average'][0]:.1f} at start")
     print(f"{args.planner} in {args.world}: wall time of plan() (ms), up to {args.cycles} cycles or {args.budget:.0f} s "
           "per setting; busy: a spinning neighbour process on one core")
     planner = make_planner(args.planner)
@@ -115,12 +112,12 @@ def main() -> None:
             rows.append(row)
             print(f"{n:>8} {neighbour:>10} {row['cycles']:>7} {row['median_ms']:>8.1f} {row['p99_ms']:>8.1f} "
                   f"{row['median_busy_over_idle']:>10.2f}", flush=True)
-            machine["load_average_1min_end"] = os.getloadavg()[0]
+            machine["load_average_end"] = provenance.load_average()
             out.parent.mkdir(parents=True, exist_ok=True)  # rewritten after every row: a killed run keeps its rows
             out.write_text(json.dumps({"machine": machine, "world": args.world, "planner": args.planner,
                                        "cycles": args.cycles, "budget_s": args.budget, "warmup": args.warmup,
                                        "rows": rows}, indent=1) + "\n")
-    print(f"load {machine['load_average_1min_end']:.1f} at the end; wrote {out}")
+    print(f"load {machine['load_average_end'][0]:.1f} at the end; wrote {out}")
 
 
 if __name__ == "__main__":

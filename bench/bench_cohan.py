@@ -21,13 +21,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 from timing import drive_cycles
 
+from crowdfm import provenance
 from crowdfm.errors import ScenarioError
 from crowdfm.planning.baselines.cohan import CoHANConfig, CoHANPlanner
 
@@ -79,15 +79,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--solver", default="lm", choices=["lm", "trf"])
     args = parser.parse_args()
+    machine = provenance.machine()
     rows = []
     for name in args.worlds:
         try:
             rows.append(run_world(name, args.cycles, args.seed, args.solver))
         except ScenarioError as exc:  # lobby_35 without the PEDSIM files
             print(f"skipped {name}: {exc}")
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-               "load_average": os.getloadavg()}
+    machine["load_average_end"] = provenance.load_average()
     print(f"machine: {machine}")
     print(f"planner cohan, solver {args.solver}, {args.cycles} cycles per world, budget {BUDGET_MS:.0f} ms")
     print(f"{'world':<12} {'median ms':>10} {'p99 ms':>8} {'max ms':>8} {'> budget':>9} {'cpu med':>8} {'cpu p99':>8}"

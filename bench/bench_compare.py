@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -81,7 +80,9 @@ def main() -> None:
         worker(args.planners, args.world, args.cycles, args.seed, args.clock)
         return
     trees = {"baseline": str(Path(args.baseline_src).resolve()), "this": str(ROOT.parent / "src")}
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0]}
+    from crowdfm import provenance  # here, not at the top: the worker may run a baseline tree without it
+
+    machine = provenance.machine()
     raw = {tree: {p: {"plan_ms": [], "timings": []} for p in args.planners} for tree in trees}
     t0 = time.perf_counter()
     for r in range(args.rounds):
@@ -95,7 +96,7 @@ def main() -> None:
                 raw[tree][p]["timings"] += v["timings"]
             print(f"round {r + 1}/{args.rounds} {tree} done ({time.perf_counter() - t0:.0f} s, load "
                   f"{os.getloadavg()[0]:.1f})", flush=True)
-    machine["load_average_1min_end"] = os.getloadavg()[0]
+    machine["load_average_end"] = provenance.load_average()
     rows = []
     for p in args.planners:
         for tree in trees:
@@ -117,8 +118,8 @@ def main() -> None:
         for cem in ("cem", "cem:priest"):
             if fm in this and cem in this:
                 speedups[f"{cem} / {fm} (this tree)"] = this[cem]["plan_ms_median"] / this[fm]["plan_ms_median"]
-    print(f"machine: {machine['platform']} | {machine['cpu_count']} CPUs | load {machine['load_average_1min']:.1f} at "
-          f"start, {machine['load_average_1min_end']:.1f} at the end; {args.world}, 1 torch thread, medians in ms over "
+    print(f"machine: {machine['platform']} | {machine['cpu_count']} CPUs | load {machine['load_average'][0]:.1f} at "
+          f"start, {machine['load_average_end'][0]:.1f} at the end; {args.world}, 1 torch thread, medians in ms over "
           f"{args.rounds} alternating rounds; stage clocks: {args.clock}")
     header = (f"{'planner':<12} {'tree':<9} {'encode':>7} {'flow':>7} {'proj':>7} {'select':>7} {'total':>7} "
               f"{'plan()':>7} {'p99':>7}")

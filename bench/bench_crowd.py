@@ -9,13 +9,12 @@ enough that every agent has many neighbours within PEDSIM's 10 m range), and the
 from __future__ import annotations
 
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
+from crowdfm import provenance
 from crowdfm.sim.crowd import Crowd
 from crowdfm.sim.scenario import AgentCluster, Scenario, Waypoint
 
@@ -57,9 +56,7 @@ def time_step(agents: int) -> dict:
 
 
 def main() -> None:
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "python": platform.python_version(),
-               "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
+    machine = provenance.machine()
     rows = [time_step(n) for n in COUNTS]
     base = rows[0]["median_ms"]
     print(f"machine: {machine['platform']}, {machine['cpu_count']} CPUs, OMP_NUM_THREADS={machine['omp_num_threads']}")

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 from pathlib import Path
 
 import numpy as np
 import torch
 from timing import drive_cycles
 
+from crowdfm import provenance
 from crowdfm.models.crowdsurfer.checkpoint import load_crowdsurfer
 from crowdfm.models.crowdsurfer.model import CrowdSurferModel, CrowdSurferModelConfig
 from crowdfm.models.crowdsurfer.pixelcnn import PriorConfig
@@ -70,7 +69,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(ROOT / "results" / "bench_crowdsurfer.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    load_before = os.getloadavg()
+    machine = provenance.machine()
     rows = {}
     for name, model in models(args.checkpoint).items():
         recorder = Recorder(CrowdSurferPlanner(model=model))
@@ -88,8 +87,7 @@ def main() -> None:
     print(f"factorised : autoregressive total = {ratio:.3f}")
     result = {"world": args.world, "cycles": args.cycles, "threads": args.threads, "checkpoint": args.checkpoint,
               "rows": rows, "ratio_factorised_to_autoregressive": ratio,
-              "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                          "load_before": load_before, "load_after": os.getloadavg()}}
+              "machine": {**machine, "load_average_end": provenance.load_average()}}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -31,6 +29,7 @@ import numpy as np
 import torch
 from timing import drive_cycles
 
+from crowdfm import provenance
 from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, make_planner
@@ -94,10 +93,9 @@ def main() -> None:
     # Keyword overrides, not a CrowdFMConfig: a config passed to make_planner is used as it is, which would give
     # every name the same pipeline (the registered names differ only in their defaults).
     overrides = {"checkpoint": checkpoint, "num_samples": args.candidates}
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "torch": torch.__version__, "load_average_1min": os.getloadavg()[0]}
+    machine = provenance.machine()
     print(f"machine: {machine['platform']} | {machine['processor']} | {machine['cpu_count']} CPUs | "
-          f"torch {machine['torch']} | load {machine['load_average_1min']:.1f} at start (a loaded machine gives upper bounds)")
+          f"torch {machine['torch']} | load {machine['load_average'][0]:.1f} at start (a loaded machine gives upper bounds)")
     print(f"world {args.world}, K = {args.candidates}, checkpoint {checkpoint}; medians over {args.cycles} cycles (ms); "
           f"target {TARGET_MS:.0f} ms")
     header = (f"{'planner':<13} {'thr':>3} {'encode':>7} {'flow':>7} {'proj':>7} {'select':>7} {'total':>7} "
@@ -118,7 +116,7 @@ def main() -> None:
                   f"{r['selection_ms']:>7.1f} {r['total_ms']:>7.1f} {r['plan_ms_median']:>7.1f} {r['plan_ms_p90']:>7.1f} "
                   f"{r['cpu_ms']:>7.1f} {r['runner_over_total']:>7.3f} {r['total_over_first']:>7.2f} "
                   f"{r['total_over_first_threads']:>6.2f}", flush=True)
-            machine["load_average_1min_end"] = os.getloadavg()[0]
+            machine["load_average_end"] = provenance.load_average()
             out.parent.mkdir(parents=True, exist_ok=True)  # rewritten after every row: a killed run keeps its rows
             out.write_text(json.dumps({"machine": machine, "world": args.world, "cycles": args.cycles,
                                        "candidates": args.candidates, "checkpoint": checkpoint, "target_ms": TARGET_MS,

@@ -12,13 +12,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from crowdfm import provenance
 from crowdfm.models.flow import CollisionGuidance, FlowModel, FlowModelConfig, GuidanceConfig, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.unet import UNetConfig
@@ -60,6 +60,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = provenance.machine()  # torch_threads: --threads
     inputs = observation_batch([full_scene()])
     rows = []
     for name, unet in SIZES.items():
@@ -93,13 +94,9 @@ def main() -> None:
         r["flow_cpu1_ratio_to_default"] = r["flow_cpu1_ms"] / base["flow_cpu1_ms"]
         r["guided_over_plain"] = r["guided_ms"] / r["flow_ms"]
 
-    machine = {
-        "platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "torch": torch.__version__, "threads": args.threads,
-        "load_average_1min": os.getloadavg()[0],
-    }
+    machine["load_average_end"] = provenance.load_average()
     print(f"machine: {machine['platform']} | {machine['processor']} | {machine['cpu_count']} CPUs | torch {machine['torch']} | "
-          f"{args.threads} threads | load {machine['load_average_1min']:.1f}")
+          f"{args.threads} threads | load {machine['load_average'][0]:.1f} at start")
     print(f"K = {args.draws} draws x S = {args.steps} Euler steps, context encoded once (batch 1); medians of {args.reps} runs, ms")
     print("wall clock at the given threads; cpu1 = one torch thread, thread CPU time (robust to other load)")
     header = (f"{'model':<20} {'unet params':>11} {'enc params':>10} {'encode':>7} {'flow':>7} {'guided':>7} {'guided20':>8} "

@@ -9,20 +9,20 @@ of medians with ratios to the first variant and writes bench/results/bench_gener
 from __future__ import annotations
 
 import json
-import os
-import platform
 import statistics
 import tempfile
 from pathlib import Path
 
 import tyro
 
+from crowdfm import provenance
 from crowdfm.data.generate import GenerateConfig, generate
 
 
 def main(samples: int = 200, repeats: int = 3, workers: tuple[int, ...] = (1, 2), presets: tuple[str, ...] = ("fast",),
          seed: int = 0) -> None:
     """samples: samples per run; repeats: runs per variant; workers: worker counts; presets: cem presets; seed: seed."""
+    machine = provenance.machine()
     rows = []
     for preset in presets:
         for w in workers:
@@ -35,8 +35,7 @@ def main(samples: int = 200, repeats: int = 3, workers: tuple[int, ...] = (1, 2)
             rows.append({"preset": preset, "workers": w, "median_samples_per_second": statistics.median(rates),
                          "runs": rates})
     base = rows[0]["median_samples_per_second"]
-    machine = {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-               "python": platform.python_version(), "load_average_1min": round(os.getloadavg()[0], 2)}
+    machine["load_average_end"] = provenance.load_average()
     print(f"machine: {machine}")
     print(f"{'preset':<10} {'workers':>7} {'samples/s (median)':>19} {'ratio':>6}")
     for row in rows:

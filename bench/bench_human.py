@@ -12,8 +12,6 @@ Prints tables of medians and writes bench/results/bench_human.json.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -21,6 +19,7 @@ from pathlib import Path
 import torch
 import tyro
 
+from crowdfm import provenance
 from crowdfm.data.human import HumanConfig, human_samples
 from crowdfm.models.inputs import observation_batch
 from crowdfm.models.scorer import Scorer, ScorerConfig
@@ -79,8 +78,7 @@ def bench_scorer(repeats: int) -> list[dict]:
 
 def main(repeats: int = 3, scan_stride: int = 5) -> None:
     """repeats: runs per measurement (median reported); scan_stride: frame stride of the scanned subset."""
-    machine = {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-               "python": platform.python_version(), "torch": torch.__version__}
+    machine = provenance.machine()
     print(f"machine: {machine}")
     result = {"machine": machine, "repeats": repeats, "scan_stride": scan_stride,
               "files": bench_files(repeats, scan_stride), "scorer": bench_scorer(repeats)}

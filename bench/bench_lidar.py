@@ -13,12 +13,11 @@ The ratio is dense / windowed (> 1: the windowed scan is faster).
 from __future__ import annotations
 
 import json
-import os
-import platform
 from pathlib import Path
 
 import numpy as np
 
+from crowdfm import provenance
 from crowdfm.sim.lidar import Lidar, LidarConfig
 from timing import median_ms
 
@@ -59,9 +58,7 @@ def dense_scan(lidar: Lidar, pose, walls, centres, radii) -> np.ndarray:
 
 
 def main() -> None:
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
-               "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "load_average": os.getloadavg()}
+    machine = provenance.machine()
     lidar = Lidar(LidarConfig(beams=1080))
     rows = []
     for n in CIRCLES:

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from crowdfm import provenance
 from crowdfm.observation import Observation
 from crowdfm.planning.cem import CEMConfig, CEMPlanner
 from crowdfm.planning.projection import Projection, ProjectionConfig
@@ -53,6 +52,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = provenance.machine()  # torch_threads: --threads
     rng = np.random.default_rng(0)
     rows = []
     proj = Projection(ProjectionConfig())
@@ -76,8 +76,6 @@ def main() -> None:
     cem_default = next(r["median_ms"] for r in rows if r["case"] == "cem cycle (default)")
     for r in rows:
         r["ratio"] = r["median_ms"] / (base if r["case"].startswith("projection") else cem_default)
-    machine = {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-               "torch": torch.__version__, "threads": torch.get_num_threads()}
     print(f"machine: {machine}")
     print(f"{'case':<28}{'median ms':>12}{'ratio':>9}   ratio: to projection B=64 / to cem default; quartiles in ms")
     for r in rows:

@@ -12,13 +12,12 @@ points + 10 pedestrians). Writes bench/results/bench_projection_quality.json.
 from __future__ import annotations
 
 import json
-import os
-import platform
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from crowdfm import provenance
 from crowdfm.observation import Observation
 from crowdfm.planning import costs
 from crowdfm.planning.obstacles import build_obstacles
@@ -70,6 +69,7 @@ def fractions(coeffs: torch.Tensor, xy, mask, radii, cfg: ProjectionConfig) -> d
 
 def main() -> None:
     torch.set_num_threads(2)
+    machine = provenance.machine()
     rng = np.random.default_rng(2024)
     cfg = ProjectionConfig()
     proj = Projection(cfg)
@@ -88,7 +88,6 @@ def main() -> None:
     keys = list(before[0])
     table = {k: {"before": float(np.mean([b[k] for b in before])), "after": float(np.mean([a[k] for a in after]))}
              for k in keys}
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch": torch.__version__}
     print(f"machine: {machine}")
     print(f"{NUM_SCENES} scenes x {NUM_CANDIDATES} candidates; median residual after projection "
           f"{np.median(residuals):.3f}")

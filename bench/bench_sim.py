@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
+from crowdfm import provenance
 from crowdfm.errors import ScenarioError
 from crowdfm.sim.scenario import load_scenario
 from crowdfm.sim.world import World, WorldConfig
@@ -52,6 +51,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=200)
     args = ap.parse_args()
+    machine = provenance.machine()
     try:
         load_scenario("cumberland_35")
         world_name = "cumberland_35"
@@ -59,13 +59,13 @@ def main() -> None:
         world_name = "plaza"
     rows = [bench(world_name, n, args.repeats if n <= 100 else max(20, args.repeats // 5)) for n in (35, 45, 100, 500, 1000)]
     base = rows[0]["step_ms_median"] / rows[0]["agents"]
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, numpy {np.__version__}")
+    print(f"machine: {machine['processor']}, {machine['cpu_count']} cores, numpy {machine['numpy']}")
     print(f"{'agents':>7} {'step ms (median)':>17} {'p90':>7} {'crowd substep ms':>17} {'ms/agent vs 35':>15}")
     for r in rows:
         print(f"{r['agents']:>7} {r['step_ms_median']:>17.2f} {r['step_ms_p90']:>7.2f} {r['crowd_substep_ms_median']:>17.3f}"
               f" {r['step_ms_median'] / r['agents'] / base:>15.2f}")
     out = Path(__file__).parent / "results" / "bench_sim.json"
-    out.write_text(json.dumps({"machine": platform.platform(), "cpus": os.cpu_count(), "rows": rows}, indent=2))
+    out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
     print(f"wrote {out}")
 
 

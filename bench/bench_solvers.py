@@ -28,14 +28,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from crowdfm import provenance
 from crowdfm.eval.flow_quality import _sample_seed, candidate_metrics
 from crowdfm.models.flow import evaluations
 from crowdfm.observation import Observation
@@ -108,14 +107,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     settings = list(dict.fromkeys([BASE, REFERENCE, *args.solvers]))
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch": torch.__version__,
-               "threads": args.threads, "load_average_1min": os.getloadavg()[0]}
+    machine = provenance.machine()  # torch_threads: --threads
     if args.data:
         items = [("val", obs, experts) for obs, experts in dataset_observations(args.data, args.samples, args.seed)]
     else:
         items = [(w, obs, None) for w in args.worlds for obs in rollout_observations(w, args.observations, seed=args.seed)]
     print(f"{len(items)} observations ({'validation split of ' + args.data if args.data else ', '.join(args.worlds)}); "
-          f"K = {args.candidates}; load {machine['load_average_1min']:.1f}", flush=True)
+          f"K = {args.candidates}; load {machine['load_average'][0]:.1f}", flush=True)
     planners = {(s, p): make_planner(name, num_samples=args.candidates, **parse_setting(s))
                 for s in settings for p, name in PIPELINES.items()}
     for planner in planners.values():  # the first plan() traces the frozen U-Net: not timed
@@ -158,7 +156,7 @@ def main() -> None:
     for r in rows:
         r["flow_ms_over_base"] = r["flow_ms"] / base[r["pipeline"]]["flow_ms"]
         r["collision_free_minus_base"] = r["collision_free"] - base[r["pipeline"]]["collision_free"]
-    machine["load_average_1min_end"] = os.getloadavg()[0]
+    machine["load_average_end"] = provenance.load_average()
     header = (f"{'pipeline':<17} {'setting':<14} {'NFE':>3} {'coll.-free':>10} {'d base':>7} {'any free':>8} "
               f"{'to_ref m':>8} {'to_base m':>9} {'ref_near':>8} {'pairwise':>8} {'modes':>6} "
               + (f"{'best-of-K':>9} " if args.data else "") + f"{'flow ms':>8} {'/base':>6}")
@@ -175,7 +173,7 @@ def main() -> None:
                                "candidates": args.candidates, "reference": REFERENCE, "base": BASE, "rows": rows},
                               indent=1) + "\n")
     print(f"distances in m; d base: collision-free minus {BASE}'s; flow ms: median flow stage (loaded machine: "
-          f"upper bounds, compare the /base ratios); load {machine['load_average_1min_end']:.1f} at the end; wrote {out}")
+          f"upper bounds, compare the /base ratios); load {machine['load_average_end'][0]:.1f} at the end; wrote {out}")
 
 
 if __name__ == "__main__":

@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import sys
 import time
 import warnings
@@ -26,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdfm import provenance
 from crowdfm.sim.crowd import ROBOT_INTERACTIONS, CrowdConfig
 from crowdfm.sim.scenario import load_scenario
 from crowdfm.sim.standing import HORIZONS, standing_trials, touch_rates
@@ -50,9 +49,7 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=float, default=15.0)
     ap.add_argument("--horizon", type=float, default=30.0)
     args = ap.parse_args(argv)
-    machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "python": platform.python_version(),
-               "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "load_average_start": list(os.getloadavg())}
+    machine = provenance.machine()
     horizons = tuple(h for h in HORIZONS if h <= args.horizon) or (args.horizon,)
     rows, everything = [], []
     for world in args.worlds:
@@ -77,9 +74,9 @@ def main(argv=None) -> None:
             everything += [{"world": world, "crowd": model, **t.as_dict()} for t in trials]
             cells = "  ".join(f"{r['touched']:>3}/{r['trials']:<3} {r['rate']:5.1%}" for r in rates.values())
             print(f"{world:<13} {model:<7} {cells}  skipped {row['skipped']:>2}  {row['seconds']:5.0f} s", flush=True)
-    machine["load_average_end"] = list(os.getloadavg())
+    machine["load_average_end"] = provenance.load_average()
     print(f"touched within {', '.join(f'{h:g}' for h in horizons)} s of standing; seeds 0-{args.seeds - 1}, "
-          f"{args.points} route points, {args.warmup:g} s warm-up; load average {machine['load_average_start'][0]:.1f}"
+          f"{args.points} route points, {args.warmup:g} s warm-up; load average {machine['load_average'][0]:.1f}"
           f" -> {machine['load_average_end'][0]:.1f} on {machine['cpu_count']} CPUs")
     out = Path(__file__).resolve().parent / "results" / "bench_standing.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from crowdfm import provenance
 from crowdfm.planning.base import make_planner
 
 ROOT = Path(__file__).resolve().parent
@@ -58,9 +57,7 @@ def main() -> None:
     torch.set_num_threads(1)
     obs_list = observations(args.planner, args.world, args.observations)
     planners = {name: make_planner(args.planner, split=split) for name, (_, split) in SETTINGS.items()}
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-               "affinity": len(os.sched_getaffinity(0)), "torch": torch.__version__,
-               "load_average_1min": os.getloadavg()[0]}
+    machine = provenance.machine()
     for name, (threads, _) in SETTINGS.items():  # warm-up: traces, numba, allocator
         torch.set_num_threads(threads)
         planners[name].plan(obs_list[0])
@@ -77,7 +74,7 @@ def main() -> None:
                 cpu[name].append((time.process_time() - c0) * 1e3)
                 stages[name].append(plan.timings)
     torch.set_num_threads(1)
-    machine["load_average_1min_end"] = os.getloadavg()[0]
+    machine["load_average_end"] = provenance.load_average()
     rows = []
     for name, (threads, split) in SETTINGS.items():
         row = {"setting": name, "torch_threads": threads, "split": split, "cycles": len(wall[name]),
@@ -86,8 +83,8 @@ def main() -> None:
         row.update({f"{s}_ms": float(np.median([t[s] for t in stages[name]])) for s in STAGES})
         row["median_over_first"] = row["median_ms"] / (rows[0] if rows else row)["median_ms"]
         rows.append(row)
-    print(f"machine: {machine['platform']} | {machine['cpu_count']} CPUs ({machine['affinity']} usable) | load "
-          f"{machine['load_average_1min']:.1f} at start, {machine['load_average_1min_end']:.1f} at the end")
+    print(f"machine: {machine['platform']} | {machine['cpu_count']} CPUs ({machine['cpu_affinity']} usable) | load "
+          f"{machine['load_average'][0]:.1f} at start, {machine['load_average_end'][0]:.1f} at the end")
     print(f"{args.planner} in {args.world}, K = 64, {len(obs_list)} observations x {args.repeats}, settings interleaved")
     header = (f"{'setting':<26} {'median':>7} {'p90':>7} {'cpu':>7} {'encode':>7} {'flow':>7} {'proj':>7} "
               f"{'select':>7} {'/first':>7}")

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 from collections import defaultdict
 from pathlib import Path
 
+from crowdfm import provenance
 from crowdfm.eval.stats import paired_mcnemar, wilson_interval
 
 
@@ -52,7 +52,7 @@ def main() -> int:
         print(f"{family:<16}{n:>6}  {sa:>2}/{n:<3} [{ca[0]:.2f}, {ca[1]:.2f}]    {sb:>2}/{n:<3} [{cb[0]:.2f}, {cb[1]:.2f}]"
               f"    {m['only_a']:>7}{m['only_b']:>7}{m['p']:>8.4f}")
     if args.json:
-        out = {"a": args.a, "b": args.b, "machine": platform.platform(), "rows": rows}
+        out = {"a": args.a, "b": args.b, "machine": provenance.machine(), "rows": rows}
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
