@@ -32,7 +32,7 @@ from torch import nn
 from tqdm import tqdm
 
 from crowdfm.data.history import SplitArrays, load_split
-from crowdfm.errors import CheckpointError, ConfigError, DataError
+from crowdfm.errors import ConfigError, DataError
 from crowdfm.io import atomic_write
 from crowdfm.models.checkpoint import (
     check_config,
@@ -44,8 +44,8 @@ from crowdfm.models.crowdsurfer.embedding import EmbeddingConfig
 from crowdfm.models.crowdsurfer.model import CrowdSurferModel, CrowdSurferModelConfig
 from crowdfm.models.crowdsurfer.pixelcnn import PriorConfig
 from crowdfm.models.crowdsurfer.vqvae import VQVAE, vq_loss
-from crowdfm.train.flow import EMA, TrainResult
-from crowdfm.train.optim import OptimizerConfig, make_optimizer
+from crowdfm.train.flow import TrainResult
+from crowdfm.train.optim import EMA, OptimizerConfig, make_optimizer, restore_training, training_state
 from crowdfm.train.plots import plot_crowdsurfer_history
 from crowdfm.trajectory import DEFAULT_BASIS, mean_waypoint_distance
 
@@ -262,26 +262,15 @@ def fit_crowdsurfer(train: SplitArrays, val: SplitArrays | None, out: str | os.P
         check_config(config.model, CrowdSurferModelConfig.from_dict(state["model_config"]))
         stage, done = state["stage"], state["done"]
         optimizer, schedule, ema = start_stage(stage)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        schedule.load_state_dict(state["schedule"])
-        if ema is not None:
-            if state["ema"] is None:
-                raise CheckpointError(f"{out}: the saved run trained without EMA; pass ema=False or a new out folder")
-            ema.model.load_state_dict(state["ema"])
-            ema.updates = state["ema_updates"]
-        rng.bit_generator.state = state["rng"]
-        history, step = state["history"], state["step"]
+        history, step = restore_training(state, model, optimizer, schedule, ema, rng, out)
 
     def exported() -> CrowdSurferModel:
         return ema.model if ema is not None else model
 
     def checkpoint() -> None:
         save_training_state(out, {
-            "model_config": config.model.to_dict(), "stage": stage, "done": done, "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
-            "ema": ema.model.state_dict() if ema else None, "ema_updates": ema.updates if ema else 0,
-            "rng": rng.bit_generator.state, "history": history, "step": step})
+            "model_config": config.model.to_dict(), "stage": stage, "done": done,
+            **training_state(model, optimizer, schedule, ema, rng), "history": history, "step": step})
         save_crowdsurfer(exported(), out, {**(meta or {}), "stages": done, "steps": {
             "vqvae": config.vqvae_steps, "prior": config.prior_steps}, "vqvae_from": config.vqvae_from})
         atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))

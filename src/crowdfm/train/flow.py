@@ -27,12 +27,12 @@ from torch import nn
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from crowdfm.errors import CheckpointError, ConfigError, DataError
+from crowdfm.errors import ConfigError, DataError
 from crowdfm.io import atomic_write
 from crowdfm.models.checkpoint import check_config, load_training_state, save_model, save_training_state
 from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss
 from crowdfm.models.inputs import INPUT_KEYS, inputs_from_dict
-from crowdfm.train.optim import OptimizerConfig, make_optimizer
+from crowdfm.train.optim import EMA, OptimizerConfig, make_optimizer, restore_training, training_state
 from crowdfm.train.plots import plot_flow_history
 
 
@@ -172,24 +172,6 @@ def fit_normalizer(model: FlowModel, dataset: Dataset, num_items: int, rng: np.r
     model.normalizer.fit(torch.as_tensor(coeffs[mask]), inputs)
 
 
-class EMA:
-    """An exponential moving average of a model's parameters (buffers are copied)."""
-
-    def __init__(self, model: nn.Module, decay: float):
-        self.model = copy.deepcopy(model).eval().requires_grad_(False)
-        self.decay = decay
-        self.updates = 0
-
-    @torch.no_grad()
-    def update(self, model: nn.Module) -> None:
-        self.updates += 1
-        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        for avg, p in zip(self.model.parameters(), model.parameters()):
-            avg.lerp_(p, 1 - decay)
-        for avg, b in zip(self.model.buffers(), model.buffers()):
-            avg.copy_(b)
-
-
 # ---------------------------------------------------------------------------------------------- the loop
 def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike, config: TrainFlowConfig, resume: bool = True) -> TrainResult:
     """Train on `train_set`, validate on `val_set` (None: no validation), checkpoint into `out`."""
@@ -209,17 +191,8 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
     state = load_training_state(out) if resume else None
     if state is not None:
         check_config(config.model, FlowModelConfig.from_dict(state["model_config"]))
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        schedule.load_state_dict(state["schedule"])
-        if ema is not None:
-            if state["ema"] is None:
-                raise CheckpointError(f"{out}: the saved run trained without EMA; pass ema=False or a new out folder")
-            ema.model.load_state_dict(state["ema"])
-            ema.updates = state["ema_updates"]
-        rng.bit_generator.state = state["rng"]
+        history, step = restore_training(state, model, optimizer, schedule, ema, rng, out)
         noise.set_state(state["noise"])
-        history, step = state["history"], state["step"]
     else:
         fit_normalizer(model, train_set, config.norm_samples, np.random.default_rng([config.seed, 1]))
         if ema is not None:
@@ -230,10 +203,8 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
 
     def checkpoint() -> None:
         save_training_state(out, {
-            "model_config": config.model.to_dict(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "schedule": schedule.state_dict(), "ema": ema.model.state_dict() if ema else None,
-            "ema_updates": ema.updates if ema else 0, "rng": rng.bit_generator.state, "noise": noise.get_state(),
-            "history": history, "step": step,
+            "model_config": config.model.to_dict(), **training_state(model, optimizer, schedule, ema, rng),
+            "noise": noise.get_state(), "history": history, "step": step,
         })
         save_model(exported(), out)
         atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))

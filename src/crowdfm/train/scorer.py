@@ -42,7 +42,7 @@ from crowdfm.models.scorer_checkpoint import save_scorer
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.selection import choosable
 from crowdfm.train.candidates import CandidateConfig, CandidateSet, cost_and_free, load_candidates, load_flow
-from crowdfm.train.optim import OptimizerConfig, make_optimizer
+from crowdfm.train.optim import OptimizerConfig, make_optimizer, restore_training, training_state
 from crowdfm.train.plots import plot_scorer_history
 from crowdfm.trajectory import DEFAULT_BASIS
 
@@ -195,18 +195,13 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
         state = load_training_state(out) if resume else None
         if state is not None:
             check_config(config.model, ScorerConfig(**state["model_config"]))
-            scorer.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            schedule.load_state_dict(state["schedule"])
-            rng.bit_generator.state = state["rng"]
+            history, step = restore_training(state, scorer, optimizer, schedule, None, rng, out)
             torch.set_rng_state(state["torch_rng"])
-            history, step = state["history"], state["step"]
 
         def checkpoint() -> None:
             save_training_state(out, {
-                "model_config": asdict(config.model), "model": scorer.state_dict(), "optimizer": optimizer.state_dict(),
-                "schedule": schedule.state_dict(), "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                "history": history, "step": step,
+                "model_config": asdict(config.model), **training_state(scorer, optimizer, schedule, None, rng),
+                "torch_rng": torch.get_rng_state(), "history": history, "step": step,
             })
             save_scorer(scorer, out, meta)
             atomic_write(out / "history.json", lambda p: p.write_text(json.dumps(history)))
