@@ -83,7 +83,7 @@ def main(argv=None) -> None:
     settings = {"command": "python bench/bench_standing.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 "seeds": args.seeds, "points": args.points, "warmup": args.warmup, "horizon": args.horizon,
                 "clearance": 1.0, "wait": 5.0, "contact": 0.5, "crowd_body": {
-                    k: getattr(CrowdConfig(), k) for k in ("robot_radius", "body_weight", "body_sigma", "body_range")}}
+                    k: getattr(CrowdConfig(), k) for k in ("body_radius", "body_weight", "body_sigma", "body_range")}}
     out.write_text(json.dumps({"machine": machine, "settings": settings, "rows": rows, "trials": everything},
                               indent=2, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else x))
     print(f"wrote {out}")
