@@ -102,8 +102,12 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path, monkeypatch):
 
 
 def test_train_flow_entry_point_writes_outputs(tmp_path):
+    before = torch.get_num_threads()
     result = train_flow((TwoTargets(4), TwoTargets(2, seed=1)), str(tmp_path), steps=4, batch_size=4, warmup=1,
-                        val_every=2, ckpt_every=2, progress=False, model=TINY, ema=False)
+                        val_every=2, ckpt_every=2, progress=False, model=TINY, ema=False, torch_threads=1)
+    assert torch.get_num_threads() == before  # the thread count is restored
+    with pytest.raises(ConfigError, match="torch_threads must be an integer >= 1, got 0"):
+        train_flow((TwoTargets(4), None), str(tmp_path / "x"), steps=1, progress=False, model=TINY, torch_threads=0)
     names = {p.name for p in tmp_path.iterdir()}
     assert {"model.safetensors", "config.json", "training_state.pt", "history.json", "loss.png"} <= names
     assert len(json.loads((tmp_path / "history.json").read_text())["train"]) == 4

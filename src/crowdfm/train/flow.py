@@ -112,6 +112,7 @@ def train_flow(
     progress: bool = True,
     model: FlowModelConfig = FlowModelConfig(),
     init: str | None = None,
+    torch_threads: int | None = None,
 ) -> TrainResult:
     """Train the flow model on an expert dataset and export it to `out`.
 
@@ -134,6 +135,8 @@ def train_flow(
         model: the model architecture.
         init: fine-tune: a flow checkpoint folder (or "shipped") whose weights and normaliser start the training;
             its architecture is used (the model options must be left at their defaults or equal it).
+        torch_threads: torch intra-op threads (None: torch's default, one per core). On a machine whose cores are
+            busy with other jobs use 1: torch's threads wait for each other and a step can take 5-10x longer.
     """
     config = TrainFlowConfig(
         steps=steps, batch_size=batch_size, optim=OptimizerConfig(lr=lr, weight_decay=weight_decay, warmup=warmup), ema=ema,
@@ -141,7 +144,12 @@ def train_flow(
         progress=progress, model=copy.deepcopy(model), init=init,
     )
     train_set, val_set = _open_datasets(data)
-    return fit_flow(train_set, val_set, out, config, resume=resume)
+    if torch_threads is None:
+        return fit_flow(train_set, val_set, out, config, resume=resume)
+    from crowdfm.threads import torch_threads as threads
+
+    with threads(torch_threads):
+        return fit_flow(train_set, val_set, out, config, resume=resume)
 
 
 def _open_datasets(data) -> tuple[Dataset, Dataset | None]:
