@@ -20,6 +20,7 @@ from crowdfm.models.flow import (
     conditional_path,
     evaluations,
     ot_permutation,
+    reflow_loss,
     sample,
     time_grid,
 )
@@ -64,6 +65,34 @@ def test_loss_equals_hand_computed_value_for_identity_field():
     tau = float(torch.rand(1, generator=g, dtype=torch.float64))
     want = (((2 - tau) * xi0 - (1 - tau) * xi1) ** 2).mean()
     torch.testing.assert_close(loss, want)
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_reflow_loss_equals_a_plain_euler_loop_then_the_straight_path_loss(steps):
+    """Teacher v_T(z, tau) = -0.5 z + tau c (c from the context), student v_S(z) = z; identity normalisers."""
+    teacher = FieldModel(lambda z, tau, ctx: -0.5 * z + tau * ctx.reshape(-1, 2, 11))
+    student = FieldModel(lambda z, tau, ctx: z)
+    ctx = torch.linspace(-2, 2, 44, dtype=torch.float64).reshape(2, 22)
+    loss = reflow_loss(student, teacher, {"ctx": ctx}, torch.Generator().manual_seed(7), steps)
+    g = torch.Generator().manual_seed(7)  # the documented draw order: xi0, then tau
+    xi0 = torch.randn((2, 2, 11), generator=g, dtype=torch.float64)
+    tau = torch.rand(2, generator=g, dtype=torch.float64)
+    z, c = xi0.clone(), ctx.reshape(2, 2, 11)
+    for s in range(steps):  # Euler by hand
+        t = s / steps
+        z = z + (1 / steps) * (-0.5 * z + t * c)
+    t = tau.reshape(2, 1, 1)
+    xt = (1 - t) * xi0 + t * z
+    want = ((xt - (z - xi0)) ** 2).mean()
+    torch.testing.assert_close(loss, want)
+
+
+def test_reflow_loss_is_zero_for_a_student_that_is_the_teacher_on_straight_paths():
+    """A teacher whose field is constant in z (v = c) moves on straight lines: it is its own reflow, loss 0."""
+    field = lambda z, tau, ctx: ctx.reshape(-1, 2, 11).expand_as(z)  # noqa: E731
+    model = FieldModel(field)
+    ctx = torch.linspace(-1, 3, 66, dtype=torch.float64).reshape(3, 22)
+    assert float(reflow_loss(model, FieldModel(field), {"ctx": ctx}, torch.Generator().manual_seed(0), 4)) < 1e-20
 
 
 @pytest.mark.parametrize("coupling", ["independent", "ot"])

@@ -147,6 +147,52 @@ def test_fine_tuning_starts_from_the_given_checkpoint_and_keeps_its_normaliser(t
         fit_flow(TwoTargets(6), None, tmp_path / "none", TrainFlowConfig(steps=1, progress=False, init=str(tmp_path / "missing")))
 
 
+class TwoModes(Dataset):
+    """One observation, two equally valid experts (FORWARD and LEFT): a bimodal target, whose CFM field is curved,
+    so one Euler step of the plain flow lands between the modes."""
+
+    def __init__(self, n: int):
+        obs = Observation.empty(goal=(5.0, 2.5))
+        item = {**obs.as_dict(), "expert_coeffs": np.stack([FORWARD, LEFT]), "expert_mask": np.ones(2, bool)}
+        self.items = [item] * n
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+def test_reflow_makes_one_step_samples_match_the_teachers_five_step_samples(tmp_path):
+    """Reflow a trained bimodal model: with one Euler step the student lands closer to the teacher's 5-step
+    samples (the same noise) than the teacher itself does with one step."""
+    torch.set_num_threads(1)
+    config = TrainFlowConfig(steps=200, batch_size=32, optim=OptimizerConfig(lr=5e-3, warmup=20), ema_decay=0.98,
+                             val_every=200, ckpt_every=200, progress=False, model=TINY)
+    teacher = fit_flow(TwoModes(8), None, tmp_path / "teacher", config).model
+    tune = TrainFlowConfig(steps=200, batch_size=32, optim=OptimizerConfig(lr=2e-3, warmup=10), ema_decay=0.98,
+                           val_every=100, ckpt_every=200, progress=False, init=str(tmp_path / "teacher"),
+                           reflow_steps=5)
+    result = fit_flow(TwoModes(8), TwoModes(4), tmp_path / "reflow", tune)
+    assert [s for s, _ in result.history["val"]] == [100, 200]
+    student = result.model
+    inputs = observation_batch([Observation.empty(goal=(5.0, 2.5))])
+    z = torch.randn((256, 2, 11), generator=torch.Generator().manual_seed(3))
+    g = torch.Generator()
+
+    def draws(model, steps):
+        return DEFAULT_BASIS.positions(sample(model, model.encode(inputs), 256, steps=steps, generator=g, noise=z).numpy())
+
+    reference = draws(teacher, 5)
+    err_student = np.linalg.norm(draws(student, 1) - reference, axis=-1).mean()
+    err_teacher = np.linalg.norm(draws(teacher, 1) - reference, axis=-1).mean()
+    assert err_student < 0.85 * err_teacher, (err_student, err_teacher)  # measured 0.106 m against 0.145 m
+    with pytest.raises(ConfigError, match="give init"):
+        TrainFlowConfig(reflow_steps=5)
+    with pytest.raises(ConfigError, match="reflow_steps must be an integer >= 0"):
+        TrainFlowConfig(reflow_steps=-1, init="shipped")
+
+
 def test_cli_signature_parses_and_config_validates():
     tyro = pytest.importorskip("tyro")
     with pytest.raises(SystemExit) as exit_info:

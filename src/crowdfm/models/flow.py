@@ -144,6 +144,26 @@ def cfm_loss(model: FlowModel, batch: dict[str, torch.Tensor], generator: torch.
     return (model.velocity(xi_tau, tau, model.encode(batch)) - target).pow(2).mean()
 
 
+def reflow_loss(model: FlowModel, teacher: FlowModel, batch: dict[str, torch.Tensor], generator: torch.Generator,
+                teacher_steps: int) -> torch.Tensor:
+    """The reflow (rectified-flow distillation) loss: the CFM loss on the straight path from a noise draw xi0 to
+    xi1 = where `teacher` carries xi0 in `teacher_steps` Euler steps (no guidance), for the same context.
+
+    The pairs (xi0, xi1) are the teacher's own noise -> sample map, so a model trained on them learns paths that
+    are straight by construction and needs fewer integration steps for the same samples (Liu et al. 2023,
+    "Flow straight and fast"). batch holds the model inputs ("xi" is not used). Draws, in this order from
+    `generator`: xi0 ~ N(0, I) (B, 2, n+1), then tau ~ U(0, 1) (B,). Both models must share the normaliser.
+    """
+    with torch.no_grad():
+        context = teacher.encode(batch)
+        xi0 = draw_noise(model, context.pooled.shape[0], generator)  # (B, 2, n+1) normalised
+        xi1 = sample(teacher, context, 1, steps=teacher_steps, generator=generator, noise=xi0)[:, 0]  # metres
+        xi1 = model.normalizer.normalize_xi(xi1)  # (B, 2, n+1)
+    tau = torch.rand(xi1.shape[0], generator=generator, dtype=xi1.dtype, device=xi1.device)
+    xi_tau, target = conditional_path(xi0, xi1, tau)
+    return (model.velocity(xi_tau, tau, model.encode(batch)) - target).pow(2).mean()
+
+
 # ---------------------------------------------------------------------------------------------- sampling
 SOLVERS = ("euler", "midpoint", "heun", "ab2")
 """ODE solvers of `sample`: Euler (1 network evaluation a step, the trained default), explicit midpoint and Heun

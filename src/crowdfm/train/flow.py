@@ -30,7 +30,7 @@ from tqdm import tqdm
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.io import atomic_write
 from crowdfm.models.checkpoint import check_config, load_training_state, save_model, save_training_state
-from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss
+from crowdfm.models.flow import COUPLINGS, FlowModel, FlowModelConfig, cfm_loss, reflow_loss
 from crowdfm.models.inputs import INPUT_KEYS, inputs_from_dict
 from crowdfm.train.optim import EMA, OptimizerConfig, make_optimizer, restore_training, training_state
 from crowdfm.train.plots import plot_flow_history
@@ -66,6 +66,9 @@ class TrainFlowConfig:
     """show a tqdm progress bar"""
     model: FlowModelConfig = field(default_factory=FlowModelConfig)
     """the model to train"""
+    reflow_steps: int = 0
+    """0: learn the expert data (CFM). N >= 1: reflow: learn the noise -> sample map of the `init` model integrated
+    with N Euler steps (straight paths, so the trained flow needs fewer steps for the same samples; `init` required)"""
     init: str | None = None
     """a flow checkpoint folder whose weights and normaliser start the training (fine-tuning; "shipped": the
     package's flow); its architecture is used, and `model` must be the default or equal to it. None: fresh
@@ -80,6 +83,14 @@ class TrainFlowConfig:
             raise ConfigError(f"optim must be an OptimizerConfig, got {self.optim!r}")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if isinstance(self.reflow_steps, bool) or not isinstance(self.reflow_steps, int) or self.reflow_steps < 0:
+            raise ConfigError(f"reflow_steps must be an integer >= 0, got {self.reflow_steps!r}")
+        if self.reflow_steps and self.init is None:
+            raise ConfigError(f"reflow_steps={self.reflow_steps} distils a trained flow: give init (a checkpoint "
+                              "folder or \"shipped\")")
+        if self.reflow_steps and self.coupling != "independent":
+            raise ConfigError(f"reflow_steps pairs each noise draw with the teacher's sample; coupling must be "
+                              f"\"independent\", got {self.coupling!r}")
         if self.coupling not in COUPLINGS:
             raise ConfigError(f"coupling must be one of {COUPLINGS}, got {self.coupling!r}")
 
@@ -112,6 +123,7 @@ def train_flow(
     progress: bool = True,
     model: FlowModelConfig = FlowModelConfig(),
     init: str | None = None,
+    reflow_steps: int = 0,
     torch_threads: int | None = None,
 ) -> TrainResult:
     """Train the flow model on an expert dataset and export it to `out`.
@@ -135,13 +147,15 @@ def train_flow(
         model: the model architecture.
         init: fine-tune: a flow checkpoint folder (or "shipped") whose weights and normaliser start the training;
             its architecture is used (the model options must be left at their defaults or equal it).
+        reflow_steps: 0: learn the expert data; N >= 1: reflow the `init` model (learn where its N-step Euler
+            sampler carries each noise draw: straighter paths, fewer sampling steps for the same samples).
         torch_threads: torch intra-op threads (None: torch's default, one per core). On a machine whose cores are
             busy with other jobs use 1: torch's threads wait for each other and a step can take 5-10x longer.
     """
     config = TrainFlowConfig(
         steps=steps, batch_size=batch_size, optim=OptimizerConfig(lr=lr, weight_decay=weight_decay, warmup=warmup), ema=ema,
         ema_decay=ema_decay, seed=seed, coupling=coupling, val_every=val_every, ckpt_every=ckpt_every,
-        progress=progress, model=copy.deepcopy(model), init=init,
+        progress=progress, model=copy.deepcopy(model), init=init, reflow_steps=reflow_steps,
     )
     train_set, val_set = _open_datasets(data)
     if torch_threads is None:
@@ -235,6 +249,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         with torch.random.fork_rng(devices=[]):  # seeded initial weights, global RNG state left as it was
             torch.manual_seed(config.seed)
             model = FlowModel(config.model)
+    teacher = copy.deepcopy(model).eval().requires_grad_(False) if config.reflow_steps else None
     rng = np.random.default_rng(config.seed)
     noise = torch.Generator().manual_seed(config.seed)
     optimizer, schedule = make_optimizer(model.parameters(), config.optim, config.steps)
@@ -271,7 +286,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
     while step < config.steps:
         model.train()
         batch = collate([train_set[int(i)] for i in rng.integers(0, len(train_set), config.batch_size)], rng)
-        loss = cfm_loss(model, batch, noise, config.coupling)
+        loss = flow_loss(model, teacher, batch, noise, config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
@@ -282,7 +297,7 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
         step += 1
         history["train"].append(loss.item())
         if val_set is not None and (step % config.val_every == 0 or step == config.steps):
-            history["val"].append([step, validation_loss(exported(), val_set, config)])
+            history["val"].append([step, validation_loss(exported(), val_set, config, teacher)])
         if step % config.ckpt_every == 0 or step == config.steps:
             checkpoint()
         bar.update(1)
@@ -293,9 +308,18 @@ def fit_flow(train_set: Dataset, val_set: Dataset | None, out: str | os.PathLike
     return TrainResult(exported().eval(), history, out)
 
 
+def flow_loss(model: FlowModel, teacher: FlowModel | None, batch: dict, noise: torch.Generator,
+              config: TrainFlowConfig) -> torch.Tensor:
+    """The training objective: the CFM loss on the expert data, or with a teacher the reflow loss."""
+    if teacher is None:
+        return cfm_loss(model, batch, noise, config.coupling)
+    return reflow_loss(model, teacher, batch, noise, config.reflow_steps)
+
+
 @torch.no_grad()
-def validation_loss(model: FlowModel, val_set: Dataset, config: TrainFlowConfig) -> float:
-    """CFM loss on the first `val_samples` items, with fixed mode choices and noise (comparable over time)."""
+def validation_loss(model: FlowModel, val_set: Dataset, config: TrainFlowConfig, teacher: FlowModel | None = None) -> float:
+    """The training loss (CFM, or reflow with `teacher`) on the first `val_samples` items, with fixed mode choices
+    and noise (comparable over time)."""
     was_training = model.training
     model.eval()
     rng = np.random.default_rng([config.seed, 2])
@@ -305,6 +329,6 @@ def validation_loss(model: FlowModel, val_set: Dataset, config: TrainFlowConfig)
     for start in range(0, n, config.batch_size):
         idx = range(start, min(n, start + config.batch_size))
         batch = collate([val_set[i] for i in idx], rng)
-        total += float(cfm_loss(model, batch, noise, config.coupling)) * len(idx)
+        total += float(flow_loss(model, teacher, batch, noise, config)) * len(idx)
     model.train(was_training)
     return total / n
