@@ -186,7 +186,7 @@ def check_plan(plan: Plan, where: str) -> None:
     robot = CONTROLLER.robot
     assert 0.0 <= v <= robot.v_max and abs(w) <= robot.omega_max, f"{where}: command ({v}, {w})"
     assert not CONTROLLER.last_reason.startswith(("bad", "non-finite")), f"{where}: {CONTROLLER.last_reason}"
-    if not plan.safe:
+    if not plan.safe and not plan.evasive:  # an unsafe plan brakes, unless it is a deliberate evasion
         assert (v, w) == (0.0, 0.0)
 
 

@@ -57,7 +57,8 @@ def crowded(seed: int = 0) -> Observation:
     return obs
 
 
-def assert_valid_plan(plan: Plan, k: int = K) -> None:
+def assert_valid_plan(plan: Plan, k: int | None = None) -> None:
+    k = K + int(plan.evasive) if k is None else k  # an evasive choice comes with the straight stop as candidate K
     assert plan.coeffs.shape == (2, 11) and plan.waypoints.shape == (DEFAULT_BASIS.num_samples, 2)
     assert plan.candidates.shape == (k, 2, 11) and plan.costs.shape == (k,)
     assert np.all(np.isfinite(plan.coeffs)) and np.all(np.isfinite(plan.candidates))
@@ -226,7 +227,7 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
     obs.points_mask[:] = True
     obs.peds[0] = [2.5, 0.0, -1.0, 0.0]
     obs.peds_mask[0] = True
-    plain = planner("crowdfm-cost", checkpoint).plan(obs)
+    plain = planner("crowdfm-cost", checkpoint, safety=SafetyModel()).plan(obs)
     assert plain.info["tier"] == "rank" and not plain.evasive
     p = planner("crowdfm-cost", checkpoint, safety=SafetyModel(evade=True))
     plan = p.plan(obs)
@@ -282,3 +283,20 @@ def test_split_over_threads_plans_alike(checkpoint):
         CrowdFMConfig(num_samples=4, split=5)
     with pytest.raises(ConfigError, match="split must be an integer"):
         CrowdFMConfig(split=0)
+
+
+def test_the_full_pipeline_uses_the_measured_safety_model_and_vanilla_cfm_the_plain_one(checkpoint):
+    """crowdfm and crowdfm-cost share CROWDFM_SAFETY (chosen by the paired 50-seed runs in the README); the flow-only
+    baselines keep SafetyModel()'s defaults; a planner-config override still replaces a field of it."""
+    from crowdfm.planning.crowdfm_planner import CROWDFM_SAFETY
+    from crowdfm.planning.selection import SafetyModel
+
+    assert CROWDFM_SAFETY != SafetyModel() and CROWDFM_SAFETY.evade and CROWDFM_SAFETY.ghost_radius > 0
+    for name in ("crowdfm", "crowdfm-cost"):
+        assert planner(name, checkpoint).config.safety == CROWDFM_SAFETY
+    for name in ("cfm", "cfm-noguide"):
+        assert planner(name, checkpoint).config.safety == SafetyModel()
+    from crowdfm.eval.runner import build_planner
+
+    built = build_planner("crowdfm", {"safety.evade": False})
+    assert built.config.safety.evade is False and built.config.safety.ghost_radius == CROWDFM_SAFETY.ghost_radius

@@ -16,9 +16,9 @@ One cycle of `crowdfm` (`CrowdFMPlanner.plan`), file by file:
 Registered names (the paper's ablations):
     cfm           flow + guidance, selection by the cost function, no projection ("vanilla CFM")
     cfm-noguide   the same with lambda = 0
-    crowdfm       flow + guidance + projection + selection by the shipped scorer
-    crowdfm-cost  flow + guidance + projection + cost-function selection
-A name only sets defaults (projection, guidance, selector): a `config` passed to it is used as it is, and
+    crowdfm       flow + guidance + projection + selection by the shipped scorer, with CROWDFM_SAFETY
+    crowdfm-cost  flow + guidance + projection + cost-function selection, with CROWDFM_SAFETY
+A name only sets defaults (projection, guidance, selector, safety): a `config` passed to it is used as it is, and
 fields given as keywords override either (`make_planner("crowdfm", selector="cost")` selects by the cost).
 """
 
@@ -43,7 +43,7 @@ from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
 from crowdfm.planning.obstacles import nearest_rows
 from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
-from crowdfm.planning.selection import CostConfig, CostFunction, SafetyModel, plan_safety
+from crowdfm.planning.selection import Clearance, CostConfig, CostFunction, SafetyModel, plan_safety
 from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS
 
@@ -297,5 +297,13 @@ def _variant(name: str, **defaults):
 
 _variant("cfm", project=False, selector="cost")
 _variant("cfm-noguide", project=False, selector="cost", guidance=GuidanceConfig(scale=0.0))
-_variant("crowdfm", selector="scorer")
-_variant("crowdfm-cost", selector="cost")
+CROWDFM_SAFETY = SafetyModel(projection=Clearance(ped=0.3, point=0.1), guidance=Clearance(ped=0.3, point=0.5),
+                              prefer=0.15, evade=True, ghost_radius=0.35)
+"""the safety model of the full pipeline (crowdfm, crowdfm-cost): wider projection and guidance margins around
+people, a margin tier in the selection, evasion when nothing is collision-free, LiDAR returns on tracked people
+left out. Paired against SafetyModel()'s defaults on seeds 1000-1049 (35 pedestrians; README "Closed loop, 50
+seeds"): lobby_35 42/50 against 31/50 (13 : 2, exact McNemar p = 0.0074), freiburg_35 22/50 against 9/50 (15 : 2,
+p = 0.0023). The flow-only baselines cfm and cfm-noguide keep SafetyModel() (the paper's vanilla CFM)."""
+
+_variant("crowdfm", selector="scorer", safety=CROWDFM_SAFETY)
+_variant("crowdfm-cost", selector="cost", safety=CROWDFM_SAFETY)
