@@ -79,7 +79,8 @@ class CandidateConfig:
     """How the K candidates of a human sample are made (the same candidates for every selector)."""
 
     planner: CrowdFMConfig = field(default_factory=CrowdFMConfig)
-    """the `crowdfm` planner (default: `crowdfm-cost`'s) whose pipeline makes the candidates (num_samples = K,
+    """the `crowdfm` planner (default: `CrowdFMConfig()`, whose safety model is `SafetyModel()`: the one the shipped
+    scorer was trained and measured with, not `crowdfm_planner.CROWDFM_SAFETY`) whose pipeline makes the candidates (num_samples = K,
     steps, guidance, project, projection, safety, robot; seed: of every sample's noise) and whose cost function
     the HLP "cost" column and choose_free select with (cost, safety, robot); its flow is --flow (checkpoint must
     stay None), its selector and scorer_checkpoint are not read"""
