@@ -1,12 +1,16 @@
 """Cycle time of planner "cohan" (CoHAN 2.0's human-aware TEB) on real simulator observations, on one core.
 
-    python bench/bench_cohan.py [--worlds plaza lobby_35] [--cycles 200] [--seed 0] [--solver lm]
+    python bench/bench_cohan.py [--worlds plaza lobby_35] [--cycles 200] [--seed 0] [--solver lm] [--compare]
 
 The planner drives the robot itself through the runner's own episode loop (`eval.runner.simulate_episode`),
 for `--cycles` planning cycles per world (episodes of seed S, S+1, ... each capped at that many cycles);
 `lobby_35` needs the PEDSIM files (`../shared/data/scenarios`) and is skipped without them. Reports the median
 and p99 of the runner's wall time per `plan()` call (`Trace.plan_ms`) and of its process CPU time, the share
 of cycles over the 100 ms budget (TEB runs at 10 Hz), the median by mode (single / dual / velobs / backoff), and the episodes' outcomes.
+`--compare` runs, on every cycle's observation, a second planner with the reference backend (`CoHANConfig(
+backend="numpy")`: the edge functions of `teb_edges`, numpy) beside the default one (compiled kernels) and reports
+both CPU times per cycle (medians and their ratio, same observations, same run) and the largest difference of
+their bands, human bands and commands (the same optimum: differences at rounding level, e.g. < 1e-9 m).
 Single-threaded by construction (numpy/scipy on small sparse matrices; BLAS threads pinned to 1 here).
 Writes bench/results/bench_cohan.json with the machine and its load average: on a shared machine the numbers
 are upper bounds of the uncontended cost.
@@ -57,13 +61,65 @@ class ModeRecorder:
         return plan
 
 
-def run_world(world_name: str, cycles: int, seed: int, solver: str) -> dict:
-    recorder = ModeRecorder(CoHANPlanner(CoHANConfig(solver=solver)))
+class Comparer(ModeRecorder):
+    """A ModeRecorder of the default planner that also runs the reference backend on each observation (untimed
+    in `cpu_ms`, timed in `ref_cpu_ms`) and keeps the largest difference of their plans per cycle."""
+
+    def __init__(self, inner, reference):
+        super().__init__(inner)
+        self.reference = reference
+        self.ref_cpu_ms: list[float] = []
+        self.diffs: list[float] = []
+
+    def reset(self) -> None:
+        super().reset()
+        self.reference.reset()
+
+    def plan(self, observation):
+        start = time.process_time()
+        ref = self.reference.plan(observation)
+        self.ref_cpu_ms.append((time.process_time() - start) * 1e3)
+        plan = super().plan(observation)
+        self.diffs.append(plan_difference(plan, ref))
+        return plan
+
+
+def plan_difference(a, b) -> float:
+    """Largest absolute difference of two cohan plans' bands, time steps, human bands and commands (inf when
+    their shapes or modes differ)."""
+    if a.info.get("mode") != b.info.get("mode") or (a.command is None) != (b.command is None):
+        return float("inf")
+    pairs = [(a.command, b.command)] if a.command is not None else []
+    pairs += [(a.info.get(k), b.info.get(k)) for k in ("band", "band_dts") if k in a.info or k in b.info]
+    ha, hb = a.info.get("human_bands", []), b.info.get("human_bands", [])
+    if len(ha) != len(hb):
+        return float("inf")
+    pairs += list(zip(ha, hb))
+    worst = 0.0
+    for x, y in pairs:
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if x.shape != y.shape:
+            return float("inf")
+        worst = max(worst, float(np.max(np.abs(x - y), initial=0.0)))
+    return worst
+
+
+def run_world(world_name: str, cycles: int, seed: int, solver: str, compare: bool = False) -> dict:
+    planner = CoHANPlanner(CoHANConfig(solver=solver))
+    recorder = (Comparer(planner, CoHANPlanner(CoHANConfig(solver=solver, backend="numpy"))) if compare
+                else ModeRecorder(planner))
     plan_ms, outcomes = drive_cycles(recorder, world_name, cycles, seed)
     ms = np.asarray(plan_ms)
     modes = np.asarray(recorder.modes[: len(ms)])
     cpu = np.asarray(recorder.cpu_ms[: len(ms)])
-    return {"world": world_name, "cycles": len(ms), "median_ms": float(np.median(ms)),
+    row = {}
+    if compare:
+        ref = np.asarray(recorder.ref_cpu_ms[: len(ms)])
+        diffs = np.asarray(recorder.diffs[: len(ms)])
+        row = {"reference_cpu_median_ms": float(np.median(ref)), "reference_cpu_p99_ms": float(np.percentile(ref, 99)),
+               "speedup_cpu_median": float(np.median(ref) / np.median(cpu)),
+               "max_plan_difference": float(diffs.max()), "cycles_differing_1e-9": int((diffs > 1e-9).sum())}
+    return {**row, "world": world_name, "cycles": len(ms), "median_ms": float(np.median(ms)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
             "cpu_median_ms": float(np.median(cpu)), "cpu_p99_ms": float(np.percentile(cpu, 99)),
             "over_budget": float((ms > BUDGET_MS).mean()),
@@ -78,11 +134,13 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--solver", default="lm", choices=["lm", "trf"])
+    parser.add_argument("--compare", action="store_true", help="also run the numpy reference backend on every "
+                        "observation: CPU ratio and the largest plan difference")
     args = parser.parse_args()
     rows = []
     for name in args.worlds:
         try:
-            rows.append(run_world(name, args.cycles, args.seed, args.solver))
+            rows.append(run_world(name, args.cycles, args.seed, args.solver, args.compare))
         except ScenarioError as exc:  # lobby_35 without the PEDSIM files
             print(f"skipped {name}: {exc}")
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
@@ -96,7 +154,12 @@ def main() -> None:
         modes = ", ".join(f"{m} ({v['cycles']}: {v['median_ms']:.0f})" for m, v in r["by_mode"].items())
         print(f"{r['world']:<12} {r['median_ms']:>10.1f} {r['p99_ms']:>8.1f} {r['max_ms']:>8.1f} "
               f"{100 * r['over_budget']:>8.0f}% {r['cpu_median_ms']:>8.1f} {r['cpu_p99_ms']:>8.1f}  {modes}")
-    out = ROOT / "results" / "bench_cohan.json"
+    if args.compare:
+        print(f"{'world':<12} {'ref cpu med':>11} {'ref cpu p99':>11} {'cpu med':>8} {'ratio':>6} {'max plan diff':>14}")
+        for r in rows:
+            print(f"{r['world']:<12} {r['reference_cpu_median_ms']:>11.1f} {r['reference_cpu_p99_ms']:>11.1f} "
+                  f"{r['cpu_median_ms']:>8.1f} {r['speedup_cpu_median']:>6.2f} {r['max_plan_difference']:>14.2e}")
+    out = ROOT / "results" / ("bench_cohan_compare.json" if args.compare else "bench_cohan.json")
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"machine": machine, "args": vars(args), "budget_ms": BUDGET_MS, "rows": rows}, indent=1))
     print(f"wrote {out}")

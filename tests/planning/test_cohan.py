@@ -101,6 +101,51 @@ def test_edge_jacobian_matches_finite_differences(name, seed):
     assert checked >= total / 2
 
 
+@pytest.mark.parametrize("name", sorted(EDGES))
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=20, deadline=None)
+def test_compiled_kernels_match_the_edge_functions(name, seed):
+    """Each compiled kernel (`teb_kernels`, backend "numba") against its numpy edge function (the reference,
+    checked against finite differences above): the weighted residuals and Jacobian blocks of a one-term problem,
+    the edges reading z through a shuffled index, per-edge weights."""
+    rng = np.random.default_rng(seed)
+    v, kw = _values(name, rng, 16)
+    kw = {k: (np.ascontiguousarray(a) if isinstance(a, np.ndarray) else a) for k, a in kw.items()}
+    E, K = v.shape
+    perm = rng.permutation(E * K)
+    z = np.empty(E * K)
+    z[perm] = v.ravel()
+    index = perm.reshape(E, K)
+    R = EDGES[name](v, **kw)[0].shape[1]
+    weights = rng.uniform(0.1, 10.0, (E, R))
+    out = []
+    for backend in ("numba", "numpy"):
+        prob = te.Problem(z, np.ones(E * K, bool), [te.Term(name, EDGES[name], index, weights, kw)], backend=backend)
+        out.append(prob.evaluate(z))
+    (r1, (J1,)), (r2, (J2,)) = out
+    np.testing.assert_allclose(r1, r2, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(J1, J2, rtol=1e-13, atol=1e-13)
+
+
+def test_backends_agree_on_the_joint_problem_and_its_optimum():
+    """The dual-band problem's normal equations from the compiled kernels against the numpy reference's, and the
+    whole optimisation (4 x 8 LM iterations with resizing) from the same scene: the same bands to rounding."""
+    rng = np.random.default_rng(11)
+    probs = [_dual_problem(np.random.default_rng(2), backend=b) for b in ("numba", "numpy")]
+    x = probs[0].z[probs[0].free] + rng.normal(0, 1e-2, probs[0].num_free)
+    (ab1, g1), (ab2, g2) = [p.normal_equations(*p.evaluate(x)) for p in probs]
+    np.testing.assert_allclose(ab1, ab2, rtol=1e-12, atol=1e-12 * np.abs(ab2).max())
+    np.testing.assert_allclose(g1, g2, rtol=1e-12, atol=1e-12 * np.abs(g2).max())
+    obs = make_obs(points=corridor()[::3], peds=[[3.0, 0.3, -0.8, 0.0], [4.0, -1.0, -0.5, 0.3]], v=0.5)
+    plans = [CoHANPlanner(CoHANConfig(backend=b)).plan(obs) for b in ("numba", "numpy")]
+    assert plans[0].info["mode"] == "dual" and len(plans[0].info["human_bands"]) == 2
+    for key in ("band", "band_dts"):
+        np.testing.assert_allclose(plans[0].info[key], plans[1].info[key], rtol=0, atol=1e-9)
+    for a, b in zip(plans[0].info["human_bands"], plans[1].info["human_bands"]):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(plans[0].command, plans[1].command, rtol=0, atol=1e-9)
+
+
 @given(seed=st.integers(0, 2**31 - 1))
 @settings(max_examples=20, deadline=None)
 def test_segment_components_are_tebs_edges(seed):
@@ -138,8 +183,8 @@ def test_penalties_match_teb():
     np.testing.assert_allclose(val, [0.0, 0.51])
 
 
-def _dual_problem(rng):
-    cfg = CoHANConfig()
+def _dual_problem(rng, backend="numba"):
+    cfg = CoHANConfig(backend=backend)
     robot = straight_band([0, 0, 0], [3, 0.3, 0.1], 0.0875, 0.7, 1.2)
     humans = [straight_band([4, 1, np.pi], [-0.5, 0, np.pi], 0.16, 1.3, 1.1),
               straight_band([1.5, -0.8, 2.0], [-0.5, 0, 2.5], 0.16, 1.3, 1.1)]
@@ -400,7 +445,7 @@ def test_odd_observations_give_finite_commands_within_limits():
 
 @pytest.mark.parametrize("field, value", [("max_vel_x", 0.0), ("acc_lim_x", float("nan")), ("inner_iterations", 0),
                                           ("weight_obstacle", -1.0), ("dt_hysteresis", 0.2), ("solver", "ipopt"),
-                                          ("num_agents", 9), ("fov", 200.0)])
+                                          ("num_agents", 9), ("fov", 200.0), ("backend", "fortran")])
 def test_bad_config_names_the_field_and_value(field, value):
     with pytest.raises(ConfigError, match=f"CoHANConfig.{field}.*{value}"):
         CoHANConfig(**{field: value})

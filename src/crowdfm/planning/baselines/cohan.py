@@ -153,6 +153,9 @@ class CoHANConfig:
     """"lm": g2o's Levenberg-Marquardt (what TEB runs; banded normal equations, `teb_edges.levenberg_marquardt`),
     "trf": scipy.optimize.least_squares(method="trf") on the same residuals and sparse Jacobians (slower: its
     LSMR subproblem solves dominate)"""
+    backend: str = "numba"
+    """how the edges and normal equations are computed: "numba" (compiled loops, `teb_kernels`) or "numpy" (the
+    edge functions of `teb_edges`, the reference: the same bands to rounding, several times slower)"""
     min_dt: float = 0.01
     """s, lower bound of every time step in the solver (ours: g2o leaves dT free and its edges keep it positive)"""
     # weights (PARAMS unless said)
@@ -223,6 +226,10 @@ class CoHANConfig:
             if name == "solver":
                 if value not in ("lm", "trf"):
                     raise ConfigError(f"CoHANConfig.solver must be 'lm' or 'trf', got {value!r}")
+                continue
+            if name == "backend":
+                if value not in te.BACKENDS:
+                    raise ConfigError(f"CoHANConfig.backend must be one of {te.BACKENDS}, got {value!r}")
                 continue
             if name in ints:
                 if isinstance(value, bool) or not isinstance(value, int) or value < ints[name]:
@@ -538,7 +545,7 @@ class TEBOptimizer:
 
     def problem(self, bands: list[Band], scene: Scene) -> te.Problem:
         z, free, _ = self._layout(bands)
-        return te.Problem(z, free, self.terms(bands, scene), order=self._order(bands))
+        return te.Problem(z, free, self.terms(bands, scene), order=self._order(bands), backend=self.config.backend)
 
     def optimize(self, bands: list[Band], scene: Scene) -> tuple[list[Band], dict]:
         """TEB's optimizeTEB: outer iterations of (resize, rebuild, solve). Returns the bands and solver info."""

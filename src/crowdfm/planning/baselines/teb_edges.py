@@ -22,9 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.lapack
 import scipy.sparse
 
+from crowdfm.planning.baselines import teb_kernels as tk
+
 LN2 = float(np.log(2.0))
+_PBSV = scipy.linalg.lapack.dpbsv
 
 # --- TEB's penalties (penalties.h), vectorised: (value, d value / d var) ----------------------------------------
 
@@ -285,6 +289,22 @@ def edge_visibility(v: np.ndarray, fov: float, threshold: float, eps: float):
     return e[:, None], J
 
 
+KERNELS: dict[Callable, tuple[Callable, tuple[str, ...], tuple[str, ...]]] = {
+    edge_segment: (tk.segment, ("v_max", "v_back", "w_max", "nominal"), ("eps",)),
+    edge_acceleration: (tk.acceleration, ("acc_max", "alpha_max"), ("eps",)),
+    edge_acceleration_start: (tk.acceleration_start, ("v0", "w0", "acc_max", "alpha_max"), ("eps",)),
+    edge_via_point: (tk.via_point, ("points",), ()),
+    edge_obstacle: (tk.obstacle, ("points", "radius"), ("min_dist", "eps")),
+    edge_safety: (tk.safety, ("radius", "min_dist"), ("eps",)),
+    edge_relative_velocity: (tk.relative_velocity, (), ("threshold", "eps")),
+    edge_visibility: (tk.visibility, (), ("fov", "threshold", "eps")),
+}
+"""each edge function's compiled kernel (`teb_kernels`), its per-edge constants (broadcast to (E,), points to
+(E, 2)) and its scalar constants, in the kernel's argument order"""
+
+BACKENDS = ("numba", "numpy")
+
+
 # --- the problem ------------------------------------------------------------------------------------------------
 
 
@@ -314,9 +334,17 @@ class Problem:
     index along the band, so that all bands interleave): every TEB edge reads poses at most two indices apart,
     which bounds the bandwidth (`bandwidth`) whatever the bands' lengths. H is assembled by one scatter of the
     edges' J_e^T J_e blocks into precomputed positions (the sparsity is fixed for the problem's life), and
-    `solve` is a banded Cholesky solve: what g2o does with its sparse Cholesky, without the fill-in search."""
+    `solve` is a banded Cholesky solve: what g2o does with its sparse Cholesky, without the fill-in search.
 
-    def __init__(self, z: np.ndarray, free: np.ndarray, terms: list[Term], order: np.ndarray | None = None):
+    backend "numba" (default) evaluates the edges and assembles the normal equations with the compiled loops of
+    `teb_kernels` (one call per term); "numpy" with the edge functions and a batched matmul + bincount (the
+    reference: the same numbers to rounding)."""
+
+    def __init__(self, z: np.ndarray, free: np.ndarray, terms: list[Term], order: np.ndarray | None = None,
+                 backend: str = "numba"):
+        if backend not in BACKENDS:
+            raise ValueError(f"Problem: backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend = backend
         self.z = np.asarray(z, np.float64).copy()
         free = np.asarray(free, bool)
         self.free = np.flatnonzero(free)
@@ -332,6 +360,7 @@ class Problem:
         self.terms = [t for t in terms if len(t.index)]
         self.sizes: dict[str, int] = {}
         self._slices, self._sw, self._pairs, pairs, gcols = [], [], [], [], []
+        self._kernels: list[tuple] = []  # per term: (kernel, its constants, upper-triangle pairs (k, l))
         offset, bandwidth = 0, 0
         for t in self.terms:
             E, K = t.index.shape
@@ -345,6 +374,12 @@ class Problem:
                 raise ValueError(f"Problem: an edge of term {t.name!r} reads one entry of z twice")
             k, l = np.triu_indices(K)  # each pair of an edge's entries once: its block J_e^T J_e is symmetric
             self._pairs.append(k * K + l)
+            if backend == "numba":
+                kernel, per_edge, scalars = KERNELS[t.fn]
+                consts = tuple(np.ascontiguousarray(np.broadcast_to(np.asarray(t.kwargs[name], np.float64),
+                                                                    (E, 2) if name == "points" else (E,)))
+                               for name in per_edge) + tuple(float(t.kwargs[name]) for name in scalars)
+                self._kernels.append((kernel, consts, k.astype(np.int64), l.astype(np.int64)))
             p = position[t.index]  # (E, K) banded position of each read entry, -1 fixed
             pk, pl = p[:, k], p[:, l]  # (E, P)
             lo, hi = np.minimum(pk, pl), np.maximum(pk, pl)
@@ -359,8 +394,10 @@ class Problem:
         """u: H[i, j] = 0 for |i - j| > u in the banded order"""
         u, dump = bandwidth, (bandwidth + 1) * n
         # upper banded storage: H[i, j] (i <= j) at ab[u + i - j, j]
-        self._hpos = (np.concatenate([np.where(valid, (u + lo - hi) * n + hi, dump).ravel() for lo, hi, valid in pairs])
-                      if pairs else np.zeros(0, np.int64))
+        hpos = [np.where(valid, (u + lo - hi) * n + hi, dump).astype(np.int64) for lo, hi, valid in pairs]  # (E, P)
+        self._hpos_terms = hpos
+        self._gpos_terms = [g.reshape(t.index.shape).astype(np.int64) for g, t in zip(gcols, self.terms)]  # (E, K)
+        self._hpos = np.concatenate([h.ravel() for h in hpos]) if pairs else np.zeros(0, np.int64)
         self._gpos = np.concatenate(gcols) if gcols else np.zeros(0, np.int64)
         self._column = column
         self._csr = None
@@ -377,6 +414,12 @@ class Problem:
         z = self.state(x)
         r = np.empty(self.num_residuals)
         blocks = []
+        if self.backend == "numba":
+            for t, sw, sl, (kernel, consts, _, _) in zip(self.terms, self._sw, self._slices, self._kernels):
+                J = np.empty((len(t.index), sw.shape[1], t.index.shape[1]))
+                kernel(z, t.index, sw, *consts, r[sl], J)
+                blocks.append(J)
+            return r, blocks
         for t, sw, sl in zip(self.terms, self._sw, self._slices):
             e, J = t.fn(z[t.index], **t.kwargs)
             r[sl] = (e * sw).ravel()
@@ -389,11 +432,17 @@ class Problem:
         n = self.num_free
         if not blocks:
             return np.zeros((self.bandwidth + 1, n)), np.zeros(n)
+        size = (self.bandwidth + 1) * n
+        if self.backend == "numba":
+            ab, g = np.zeros(size + 1), np.zeros(n + 1)  # the last entries: the fixed entries' dump slots
+            for J, sl, hpos, gpos, (_, _, pk, pl) in zip(blocks, self._slices, self._hpos_terms, self._gpos_terms,
+                                                        self._kernels):
+                tk.accumulate_normal(J, r[sl], hpos, gpos, pk, pl, ab, g)
+            return ab[:size].reshape(self.bandwidth + 1, n), g[:n]
         hh = np.concatenate([np.matmul(J.transpose(0, 2, 1), J).reshape(len(J), -1)[:, pairs].ravel()  # J_e^T J_e
                              for J, pairs in zip(blocks, self._pairs)])  # (E, K, K): its upper triangle (E, P)
         gg = np.concatenate([np.matmul(r[sl].reshape(J.shape[:2])[:, None, :], J).ravel()  # J_e^T r_e (E, 1, K)
                              for J, sl in zip(blocks, self._slices)])
-        size = (self.bandwidth + 1) * n
         ab = np.bincount(self._hpos, weights=hh, minlength=size + 1)[:size].reshape(self.bandwidth + 1, n)
         g = np.bincount(self._gpos, weights=gg, minlength=n + 1)[:n]
         return ab, g
@@ -402,7 +451,16 @@ class Problem:
         """x (n,) with H x = b for H positive definite in `normal_equations`' banded storage (overwritten);
         raises numpy.linalg.LinAlgError when H is not."""
         x = np.empty(self.num_free)
-        x[self._order] = scipy.linalg.solveh_banded(ab, b[self._order], overwrite_ab=True, check_finite=False)
+        if ab.shape[0] == 2:  # tridiagonal: solveh_banded's ptsv
+            x[self._order] = scipy.linalg.solveh_banded(ab, b[self._order], overwrite_ab=True, check_finite=False)
+            return x
+        # LAPACK's banded Cholesky solve as solveh_banded calls it, without its wrapper's checks and copies
+        _, sol, info = _PBSV(ab, b[self._order][:, None], lower=0, overwrite_ab=1, overwrite_b=1)
+        if info > 0:
+            raise np.linalg.LinAlgError(f"{info}th leading minor not positive definite")
+        if info < 0:
+            raise ValueError(f"illegal value in {-info}th argument of internal pbsv")
+        x[self._order] = sol[:, 0]
         return x
 
     def _evaluate(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
