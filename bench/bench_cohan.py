@@ -11,6 +11,7 @@ of cycles over the 100 ms budget (TEB runs at 10 Hz), the median by mode (single
 backend="numpy")`: the edge functions of `teb_edges`, numpy) beside the default one (compiled kernels) and reports
 both CPU times per cycle (medians and their ratio, same observations, same run) and the largest difference of
 their bands, human bands and commands (the same optimum: differences at rounding level, e.g. < 1e-9 m).
+Each planner makes one untimed plan first (`warm_up`: numba loads its compiled kernels on first use).
 Single-threaded by construction (numpy/scipy on small sparse matrices; BLAS threads pinned to 1 here).
 Writes bench/results/bench_cohan.json with the machine and its load average: on a shared machine the numbers
 are upper bounds of the uncontended cost.
@@ -33,6 +34,7 @@ import numpy as np
 from timing import drive_cycles
 
 from crowdfm.errors import ScenarioError
+from crowdfm.observation import Observation
 from crowdfm.planning.baselines.cohan import CoHANConfig, CoHANPlanner
 
 ROOT = Path(__file__).resolve().parent
@@ -104,10 +106,22 @@ def plan_difference(a, b) -> float:
     return worst
 
 
+def warm_up(planner) -> None:
+    """One untimed dual-band plan among points and two near moving humans: loads every compiled kernel (numba's
+    disk cache, or its first compilation) outside the timed cycles."""
+    obs = Observation.empty(goal=(3.0, 0.0), velocity=(0.5, 0.0))
+    obs.points[:3], obs.points_mask[:3] = [[1.5, 1.0], [1.5, -1.0], [2.0, 1.2]], True
+    obs.peds[:2], obs.peds_mask[:2] = [[1.5, 0.3, -0.8, 0.0], [1.8, -0.4, -0.6, 0.2]], True
+    planner.plan(obs)
+    planner.reset()
+
+
 def run_world(world_name: str, cycles: int, seed: int, solver: str, compare: bool = False) -> dict:
     planner = CoHANPlanner(CoHANConfig(solver=solver))
-    recorder = (Comparer(planner, CoHANPlanner(CoHANConfig(solver=solver, backend="numpy"))) if compare
-                else ModeRecorder(planner))
+    reference = CoHANPlanner(CoHANConfig(solver=solver, backend="numpy"))
+    for p in (planner, reference):
+        warm_up(p)
+    recorder = Comparer(planner, reference) if compare else ModeRecorder(planner)
     plan_ms, outcomes = drive_cycles(recorder, world_name, cycles, seed)
     ms = np.asarray(plan_ms)
     modes = np.asarray(recorder.modes[: len(ms)])

@@ -348,11 +348,12 @@ def test_head_on_human_bands_pass_on_opposite_sides():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="CoHAN's joint plan expects the human to make room (within 2 m their band "
-                   "moves ~0.6 m, the robot's ~0.1 m), its robot-human safety edges only start at 2 m and 8 x 4 LM "
-                   "iterations from a straight band leave the safety edges far from converged (100 x 8 iterations "
-                   "double the robot's share): against a constant-velocity human that never yields the closed loop "
-                   "comes to 0.57 m (0.38-0.48 m before the behind-the-robot goal was fixed in the odometry frame)")
+@pytest.mark.xfail(strict=True, reason="under-converged plans, not the joint optimum: with the same edges and weights "
+                   "the closed loop keeps 0.66 m with 16 LM iterations per outer iteration and 0.82 m with 32, but the "
+                   "lab's 4 x 8 from straight bands leave each cycle at ~1.7x the converged cost (the robot band's "
+                   "early swerve, from the relative-velocity edges, about half the optimum's), and comes to 0.57 m; "
+                   "g2o's exact step rule (lambda factor capped at 2/3, +1e-3 on the predicted decrease) gives "
+                   "0.55 m, the cap alone 0.61 m, hateb's one-pass autoResize 0.43 m")
 def test_closed_loop_head_on_constant_velocity_human_kept_at_0_6_m():
     to_goal, to_ped, lateral = drive([[6.0, 0.05, -0.8, 0.0]], steps=50)
     assert to_ped >= 0.6, to_ped
