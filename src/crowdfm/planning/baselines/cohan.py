@@ -29,7 +29,7 @@ The optimisation (`teb_edges.py` for the edges):
 
 Differences from hateb's own code, found and measured but not changed (issue 19): hateb's `autoResize` is the
 one-pass TEB version (halve every step above dt_ref + hyst, merge below dt_ref - hyst), ours the newer TEB's loop
-with the carry-over branch (in closed loop a head-on walker came to 0.434 m with theirs, 0.569 m with ours); its
+with the carry-over branch (in closed loop a head-on walker came to 0.434 m with theirs and g2o's step cap, 0.569 m with ours); its
 human bands use the robot's acceleration edges (`cfg_->robot.acc_lim_x/theta`, so `agent_acc_lim_*` is never
 read); the humans' start velocity is the tracked twist in the odometry frame read as a forward speed; the lab's
 `max_vel_y: 0.7` and `max_agent_vel_y: 0.4` select hateb's holonomic edges with `weight_kinematics_nh: 1.0`; the
