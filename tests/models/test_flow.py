@@ -294,3 +294,41 @@ def test_a_bad_solver_is_named():
     model = FieldModel(lambda z, tau, ctx: torch.zeros_like(z))
     with pytest.raises(ConfigError, match="solver must be one of"):
         sample(model, _zero_context(), 1, generator=torch.Generator(), solver="rk45")
+
+
+@pytest.mark.parametrize("steps", [1, 2, 5])
+def test_endpoint_guidance_equals_a_plain_euler_loop(steps):
+    """guide_at="endpoint": every Euler step evaluates the guidance at z + (1 - tau) v(z, tau) (the field's
+    predicted sample) and subtracts it from v; against a plain loop with a nonlinear field and guidance."""
+    field = lambda z, tau, ctx: torch.sin(z) * (1.0 + tau) + ctx[:, :1, None].repeat_interleave(2, 0)  # noqa: E731
+    model = FieldModel(field)
+    ctx = torch.tensor([[0.3, 0.0], [-0.2, 0.0]], dtype=torch.float64)
+    context = Context(ctx[:, None], ctx)
+    guidance = lambda y, normalizer, k: 0.4 * y**3 - 0.1  # noqa: E731
+    out = sample(model, context, 2, steps=steps, generator=torch.Generator().manual_seed(4), guidance=guidance,
+                 guide_at="endpoint")
+    z = torch.randn((4, 2, 11), generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    for s in range(steps):
+        tau = s / steps
+        v = field(z, torch.as_tensor(tau, dtype=z.dtype), ctx)
+        z = z + (v - guidance(z + (1 - tau) * v, None, 2)) / steps
+    torch.testing.assert_close(out, z.reshape(2, 2, 2, 11))
+    current = sample(model, context, 2, steps=steps, generator=torch.Generator().manual_seed(4), guidance=guidance)
+    assert not torch.allclose(current, out)  # the default evaluates at z itself
+
+
+def test_endpoint_guidance_without_guidance_is_the_plain_flow():
+    model = FieldModel(lambda z, tau, ctx: torch.cos(z) - tau)
+    a = sample(model, _zero_context(), 3, steps=3, generator=torch.Generator().manual_seed(1), guide_at="endpoint")
+    b = sample(model, _zero_context(), 3, steps=3, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b)
+
+
+def test_a_bad_guidance_place_is_named():
+    model = FieldModel(lambda z, tau, ctx: torch.zeros_like(z))
+    with pytest.raises(ConfigError, match="guide_at must be one of"):
+        sample(model, _zero_context(), 1, generator=torch.Generator(), guide_at="start")
+    from crowdfm.planning.guidance import GuidanceConfig
+
+    with pytest.raises(ConfigError, match="GuidanceConfig.at must be"):
+        GuidanceConfig(at="start")

@@ -191,6 +191,24 @@ def test_guidance_lowers_the_collision_cost_of_the_candidates(checkpoint):
     assert l_strong < float(l_guided.mean()) < l_weak < float(l_plain.mean())  # monotone in lambda
 
 
+
+def test_endpoint_guidance_reaches_the_sampler_and_lowers_the_cost(checkpoint):
+    """GuidanceConfig(at="endpoint") is what the planner's sampler uses: its candidates differ from the default's
+    on the same noise, and they too have a lower guidance hinge than the unguided ones."""
+    obs = Observation.empty(goal=(6.0, 0.0), velocity=(0.6, 0.0))
+    xs = np.linspace(0.8, 4.0, 40)
+    obs.points[:40] = np.stack([xs, np.zeros(40)], axis=1)
+    obs.points_mask[:40] = True
+    config = GuidanceConfig(at="endpoint")
+    near = build_obstacles(obs, config.max_points, None)
+    cost = CollisionGuidance(config, near, CrowdFMConfig().safety.distance(near, "guidance", CrowdFMConfig().robot)).cost
+    endpoint = planner("cfm", checkpoint, guidance=config).plan(obs).candidates
+    current = planner("cfm", checkpoint, guidance=GuidanceConfig()).plan(obs).candidates
+    plain = planner("cfm-noguide", checkpoint).plan(obs).candidates
+    assert not np.allclose(endpoint, current)
+    l_end, l_plain = (float(cost(torch.as_tensor(c)[None]).mean()) for c in (endpoint, plain))
+    assert l_plain > 0.05 and l_end < 0.7 * l_plain
+
 def test_selector_cost_selects_by_the_cost_function_by_every_route(checkpoint):
     """`crowdfm` configured with selector="cost" ranks by J, whether the config, a keyword or the command
     line's --planner-config says so; its default is the scorer."""

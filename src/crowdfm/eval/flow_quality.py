@@ -89,6 +89,7 @@ def eval_flow(
     steps: int = 5,
     seed: int = 0,
     guidance_scale: float = 100.0,
+    guidance_at: str = "current",
     mode_radius: float = 0.5,
     val_fraction: float = 0.1,
     split_seed: int = 0,
@@ -105,6 +106,7 @@ def eval_flow(
         steps: Euler steps of the flow ODE.
         seed: seed of the subset choice and of the noise (one torch seed per sample, shared by the pipelines).
         guidance_scale: lambda of the collision-cost guidance of the guided pipelines.
+        guidance_at: where the sampler evaluates the guidance: "current" (the paper's) or "endpoint" (the sample the field predicts at tau = 1; for few-step flows).
         mode_radius: distance that separates two modes in the mode count, m.
         val_fraction: share of episodes held out (must match training to evaluate on unseen episodes).
         split_seed: seed of the train/validation split (must match training).
@@ -121,7 +123,7 @@ def eval_flow(
     indices = np.sort(rng.choice(len(dataset), size=samples, replace=False)) if len(dataset) > samples else np.arange(len(dataset))
 
     common = {"checkpoint": checkpoint, "num_samples": num_candidates, "steps": steps}
-    guided = {"guidance": GuidanceConfig(scale=guidance_scale)}
+    guided = {"guidance": GuidanceConfig(scale=guidance_scale, at=guidance_at)}
     planners = {row: make_planner(name, **common, **({} if name == "cfm-noguide" else guided))
                 for row, name in PIPELINES.items()}
     cost = CrowdFMConfig().cost_function()  # every pipeline's cost function and safety model (the default)
@@ -146,7 +148,7 @@ def eval_flow(
     result = {
         "data": str(data), "checkpoint": checkpoint, "split": "val", "samples": len(indices),
         "split_size": len(dataset), "num_candidates": num_candidates, "steps": steps, "seed": seed,
-        "guidance": {"scale": guidance_scale}, "safety": asdict(cost.safety), "mode_radius": mode_radius,
+        "guidance": {"scale": guidance_scale, "at": guidance_at}, "safety": asdict(cost.safety), "mode_radius": mode_radius,
         "pipelines": PIPELINES, "summary": summary,
         "machine": machine(),
     }
@@ -162,7 +164,7 @@ def format_table(result: dict) -> str:
     """The summary as a text table (means over the evaluated samples)."""
     lines = [f"flow quality on {result['samples']} validation samples of {result['data']}: K = "
              f"{result['num_candidates']}, {result['steps']} Euler steps, guidance lambda = "
-             f"{result['guidance']['scale']}; means over samples",
+             f"{result['guidance']['scale']} at the {result['guidance'].get('at', 'current')} sample; means over samples",
              f"{'pipeline':<24} {'coll.-free':>10} {'any free':>8} {'best-of-K':>9} {'to expert':>9} "
              f"{'pairwise':>8} {'modes':>6} {'plan ms':>8}"]
     lines.append("-" * len(lines[-1]))

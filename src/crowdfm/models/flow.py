@@ -173,6 +173,9 @@ SCHEDULES = ("uniform", "late", "early")
 """time grids over [0, 1] of `sample`: "uniform" tau_i = i / S; "late" tau_i = 1 - (1 - i / S)^2 (short steps near
 the data end tau = 1); "early" tau_i = (i / S)^2 (short steps near the noise end)"""
 
+GUIDE_AT = ("current", "endpoint")
+"""where `sample` evaluates the guidance: at the current z, or at the field's predicted endpoint"""
+
 VelocityField = Callable[[torch.Tensor, float, Context], torch.Tensor]
 """the vector field (xi_tau (B * K, 2, n+1) normalised, tau, context) -> v; `FlowModel.velocity` or a frozen copy
 of it (`crowdfm.models.frozen.FrozenField`)"""
@@ -219,11 +222,16 @@ def sample(
     schedule: str = "uniform",
     velocity: VelocityField | None = None,
     noise: torch.Tensor | None = None,
+    guide_at: str = "current",
 ) -> torch.Tensor:
     """K = num_samples trajectories per context row by integrating dz/dtau = f(z, tau) = v(z, tau, C)
-    [- guidance(z, normalizer, K)] from tau = 0 (z ~ N(0, I)) to tau = 1 with `solver` over the `steps` intervals
+    [- guidance(y, normalizer, K)] from tau = 0 (z ~ N(0, I)) to tau = 1 with `solver` over the `steps` intervals
     of the `schedule` time grid (`evaluations(solver, steps)` network calls); returns (B, K, 2, n+1) metres.
-    The guidance is part of f, so it is evaluated wherever the field is.
+    The guidance is part of f, so it is evaluated wherever the field is, at y = z (`guide_at="current"`, the
+    paper's) or at y = z + (1 - tau) v, the sample the field predicts at tau = 1 (`"endpoint"`; its gradient is
+    used as it is, not carried back through the network). At tau = 0 z is noise, so "current" pushes by the
+    collision cost of random trajectories; with few steps those pushes scatter the samples, "endpoint" guides
+    the trajectory each draw is heading for (exact for a straight, reflowed field).
 
     The context (batch B) is encoded once by the caller and shared by the K draws. `velocity` (default
     `model.velocity`) computes v; `noise` (B * K, 2, n+1), when given, is z at tau = 0 instead of a draw from
@@ -232,6 +240,8 @@ def sample(
     """
     if not (isinstance(num_samples, int) and num_samples >= 1):
         raise ConfigError(f"num_samples must be a positive integer, got {num_samples!r}")
+    if guide_at not in GUIDE_AT:
+        raise ConfigError(f"guide_at must be one of {', '.join(GUIDE_AT)}, got {guide_at!r}")
     grid = time_grid(steps, schedule)
     evaluations(solver, steps)  # checks the solver's name
     velocity = model.velocity if velocity is None else velocity
@@ -246,7 +256,10 @@ def sample(
 
     def f(z: torch.Tensor, tau: float) -> torch.Tensor:
         v = velocity(z, tau, context)
-        return v if guidance is None else v - guidance(z, model.normalizer, num_samples)
+        if guidance is None:
+            return v
+        y = z if guide_at == "current" else z + (1.0 - tau) * v  # (B * K, 2, n+1) normalised
+        return v - guidance(y, model.normalizer, num_samples)
 
     previous = None  # (h, f) of the previous step, for ab2
     for s in range(steps):

@@ -201,7 +201,8 @@ class CrowdFMPlanner:
 
         def flow(z: torch.Tensor) -> torch.Tensor:
             return sample(self.model, context, len(z), steps=cfg.steps, generator=self.generator, guidance=guidance,
-                          solver=cfg.solver, schedule=cfg.schedule, velocity=self.velocity, noise=z)[0]
+                          solver=cfg.solver, schedule=cfg.schedule, velocity=self.velocity, noise=z,
+                          guide_at=cfg.guidance.at)[0]
 
         xi = torch.cat(self._parts(flow, noise.chunk(cfg.split)))  # (K, 2, n+1) ego frame, metres
         timings["flow"] = _ms(t0)

@@ -34,6 +34,9 @@ class GuidanceConfig:
     gradient is taken in normalised xi, so useful values are ~10-1000 (a unit test sees 300 halve L)"""
     max_points: int = 100
     """use only the nearest this many point-cloud slots; the cost grows linearly with it"""
+    at: str = "current"
+    """where the sampler evaluates it: "current" (the flow's z, the paper's) or "endpoint" (the sample the field
+    predicts at tau = 1; for few-step, reflowed flows: `crowdfm.models.flow.sample`'s guide_at)"""
 
     def __post_init__(self):
         if isinstance(self.scale, bool) or not (isinstance(self.scale, (int, float)) and np.isfinite(self.scale)
@@ -41,6 +44,8 @@ class GuidanceConfig:
             raise ConfigError(f"GuidanceConfig.scale must be finite and >= 0, got {self.scale!r}")
         if isinstance(self.max_points, bool) or not (isinstance(self.max_points, int) and self.max_points >= 0):
             raise ConfigError(f"GuidanceConfig.max_points must be an integer >= 0, got {self.max_points!r}")
+        if self.at not in ("current", "endpoint"):
+            raise ConfigError(f"GuidanceConfig.at must be 'current' or 'endpoint', got {self.at!r}")
 
 
 def guidance_cost(positions, obstacles_xy, mask, distance) -> torch.Tensor:
