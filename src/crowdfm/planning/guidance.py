@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from crowdfm.errors import ConfigError
+from crowdfm.models.flow import GUIDE_AT
 from crowdfm.models.normalizer import Normalizer
 from crowdfm.planning.kernels import hinge_offsets
 from crowdfm.planning.obstacles import ObstacleSet, predict
@@ -44,8 +45,8 @@ class GuidanceConfig:
             raise ConfigError(f"GuidanceConfig.scale must be finite and >= 0, got {self.scale!r}")
         if isinstance(self.max_points, bool) or not (isinstance(self.max_points, int) and self.max_points >= 0):
             raise ConfigError(f"GuidanceConfig.max_points must be an integer >= 0, got {self.max_points!r}")
-        if self.at not in ("current", "endpoint"):
-            raise ConfigError(f"GuidanceConfig.at must be 'current' or 'endpoint', got {self.at!r}")
+        if self.at not in GUIDE_AT:
+            raise ConfigError(f"GuidanceConfig.at must be one of {', '.join(GUIDE_AT)}, got {self.at!r}")
 
 
 def guidance_cost(positions, obstacles_xy, mask, distance) -> torch.Tensor:
