@@ -118,10 +118,13 @@ def warm_up(planner) -> None:
 
 def run_world(world_name: str, cycles: int, seed: int, solver: str, compare: bool = False) -> dict:
     planner = CoHANPlanner(CoHANConfig(solver=solver))
-    reference = CoHANPlanner(CoHANConfig(solver=solver, backend="numpy"))
-    for p in (planner, reference):
-        warm_up(p)
-    recorder = Comparer(planner, reference) if compare else ModeRecorder(planner)
+    warm_up(planner)
+    if compare:
+        reference = CoHANPlanner(CoHANConfig(solver=solver, backend="numpy"))
+        warm_up(reference)
+        recorder = Comparer(planner, reference)
+    else:
+        recorder = ModeRecorder(planner)
     plan_ms, outcomes = drive_cycles(recorder, world_name, cycles, seed)
     ms = np.asarray(plan_ms)
     modes = np.asarray(recorder.modes[: len(ms)])

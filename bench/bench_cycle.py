@@ -41,7 +41,7 @@ from crowdfm.eval.runner import build_planner, parse_overrides
 from crowdfm.planning.base import Plan, make_planner
 
 PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-cost")
-FLOW_PLANNERS = PLANNERS  # the names that take a flow checkpoint and K
+"""the crowdfm family: the default planners, and the names that take a flow checkpoint and K"""
 STAGES = ("encode", "flow", "projection", "selection", "total")
 TARGET_MS = 20.0
 TARGET_P99_MS = 30.0
@@ -80,7 +80,7 @@ def planner_from_spec(spec: str, flow_defaults: dict):
     if rest and "=" not in rest:
         return make_planner(name, config=rest)
     overrides = parse_overrides(tuple(rest.split(","))) if rest else {}
-    if name in FLOW_PLANNERS:
+    if name in PLANNERS:
         overrides = {**flow_defaults, **overrides}
     return build_planner(name, overrides)
 
@@ -99,13 +99,18 @@ def run_planner(spec: str, flow_defaults: dict, world_name: str, cycles: int, se
     return row
 
 
+def first_flow_row(rows: list[dict], threads: int) -> dict | None:
+    """The first row of a crowdfm-family planner at `threads` torch threads."""
+    return next((r for r in rows if r["threads"] == threads and r["planner"].partition(":")[0] in PLANNERS), None)
+
+
 def cem_ratios(rows: list[dict]) -> dict[str, float]:
     """Each cem row's runner median over the first crowdfm-family row's at the same thread count."""
     out = {}
     for r in rows:
         if r["planner"].partition(":")[0] != "cem":
             continue
-        fm = next((q for q in rows if q["threads"] == r["threads"] and q["planner"].partition(":")[0] in FLOW_PLANNERS), None)
+        fm = first_flow_row(rows, r["threads"])
         if fm:
             out[f"{r['planner']} / {fm['planner']} ({r['threads']} thr)"] = r["plan_ms_median"] / fm["plan_ms_median"]
     return out
@@ -162,7 +167,7 @@ def main() -> None:
           "cpu: process CPU time per plan() (all threads); run/tot: runner over total; /first: total over the first "
           f"row; /thr0: over the same planner at {args.threads[0]} thread(s)")
     for threads in args.threads:
-        fm = next((r for r in rows if r["threads"] == threads and r["planner"].partition(":")[0] in FLOW_PLANNERS), None)
+        fm = first_flow_row(rows, threads)
         if fm:
             print(f"{threads} thread(s), {fm['planner']}: runner median {fm['plan_ms_median']:.1f} ms "
                   f"(target <= {TARGET_MS:.0f}), p99 {fm['plan_ms_p99']:.1f} ms (target <= {TARGET_P99_MS:.0f})")
