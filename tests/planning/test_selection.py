@@ -363,3 +363,51 @@ def test_evasion_score_matches_a_loop_and_stop_brakes_at_a_max():
         assert g == pytest.approx(want, abs=1e-4)
     stop = DEFAULT_BASIS.positions(cost.stop(scene).numpy().astype(np.float64))
     assert stop[-1, 0] == pytest.approx(0.8**2 / 2, abs=0.02) and np.abs(stop[:, 1]).max() < 1e-6  # 0.32 m
+
+
+def test_escapes_are_mirror_symmetric_unicycle_paths_within_the_limits():
+    """Each escape manoeuvre starts at the robot, keeps within v_max and turns the way its heading says; the
+    escape to -h is the mirror image of the one to +h (the unicycle has no side preference)."""
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    obs = observation([], [])
+    obs.velocity[:] = (0.6, 0.0)
+    cost = CostFunction(safety=SafetyModel(evade=True, escapes=True))
+    escapes = cost.escapes(cost.scene(obs)).numpy().astype(np.float64)  # (A, 2, n+1)
+    headings = [h for _ in selection.ESCAPE_SPEEDS for h in selection.ESCAPE_HEADINGS]
+    assert escapes.shape == (len(headings), 2, DEFAULT_BASIS.num_coeffs)
+    pos = DEFAULT_BASIS.positions(escapes)  # (A, N, 2)
+    assert np.abs(pos[:, 0]).max() < 0.1  # they start at the robot (within the basis fit's smoothing, like the stop)
+    steps = np.linalg.norm(np.diff(pos, axis=1), axis=-1) / np.diff(DEFAULT_BASIS.times)  # (A, N-1) speeds
+    assert steps.max() < RobotSpec().v_max * 1.1
+    for i, h in enumerate(headings):
+        j = headings.index(-h, (i // len(selection.ESCAPE_HEADINGS)) * len(selection.ESCAPE_HEADINGS))
+        assert np.allclose(pos[j] * [1, -1], pos[i], atol=1e-5)
+        if abs(h) >= 30:
+            assert np.sign(pos[i, -1, 1]) == np.sign(h) and abs(pos[i, -1, 1]) > 0.5
+
+
+def test_escapes_win_the_evasion_when_candidates_and_the_stop_are_caught():
+    """A pedestrian overtakes from behind at 1.4 m/s in the robot's lane: the slow straight candidates and the
+    stop are all caught within 2 s; a sideways escape is not, so with `escapes` it is chosen, with a better
+    evasion score than anything the candidates and the stop offer."""
+    obs = observation([], [[-1.2, 0.0, 1.4, 0.0], [4.0, 0.0, -1.4, 0.0]])
+    obs.velocity[:] = (0.4, 0.0)
+    cands = lines_to([(1.0, 0.0), (1.5, 0.1), (0.5, -0.1)])  # (3, 2, 11): slow, straight on
+    rank = torch.tensor([0.0, 1.0, 2.0])
+    without = CostFunction(safety=SafetyModel(evade=True))
+    with_escapes = CostFunction(safety=SafetyModel(evade=True, escapes=True))
+    scene = without.scene(obs)
+    old = without.select(cands, rank, scene)
+    new = with_escapes.select(cands, rank, with_escapes.scene(obs))
+    assert old.tier == new.tier == "evade"
+    assert len(new.candidates) == len(cands) + len(selection.ESCAPE_SPEEDS) * len(selection.ESCAPE_HEADINGS) + 1
+    assert len(cands) <= new.index < len(new.candidates) - 1  # an escape, not a candidate or the stop
+    old_best = float(without.evasion(old.candidates, scene).max())
+    assert float(with_escapes.evasion(new.candidates[new.index:new.index + 1], scene)[0]) > old_best + 0.2
+    assert torch.equal(new.candidates[-1], old.candidates[-1])  # the stop is still the last option
+
+
+def test_safety_model_escapes_must_be_a_bool():
+    with pytest.raises(CrowdFMError, match="escapes"):
+        SafetyModel(escapes=1)

@@ -42,6 +42,12 @@ from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 USES = ("projection", "free", "guidance", "contact")
+ESCAPE_HEADINGS = (-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0)
+"""degrees from the robot's heading that the escape manoeuvres steer to (`CostFunction.escapes`)"""
+ESCAPE_SPEEDS = (1.0, 0.5)
+"""their speeds, times RobotSpec.v_max"""
+ESCAPE_DT = 0.1
+"""s, their control step (the velocity baselines' 10 Hz)"""
 """what the safety model's distances are for; "contact" is the world's contact distance itself (no margin)"""
 
 
@@ -85,6 +91,10 @@ class SafetyModel:
     evade: bool = False
     """selection when no candidate is collision-free: True picks the candidate, or a straight stop, with the
     largest evasion score (`CostFunction.evasion`); False picks the best-ranked one"""
+    escapes: bool = False
+    """with `evade`: the evasion also weighs escape manoeuvres (`CostFunction.escapes`: turn towards a heading
+    30-90 degrees off either side, or keep straight, at full or half speed, within the dynamic limits), not only
+    the candidates and the straight stop"""
     evade_horizon: float = 2.0
     """seconds of look-ahead of the evasion score"""
     evade_slack: float = 0.25
@@ -103,8 +113,9 @@ class SafetyModel:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"SafetyModel.{name} must be a positive number of seconds, got {v!r}")
-        if not isinstance(self.evade, bool):
-            raise ConfigError(f"SafetyModel.evade must be True or False, got {self.evade!r}")
+        for name in ("evade", "escapes"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"SafetyModel.{name} must be True or False, got {getattr(self, name)!r}")
         for use in USES[:3]:
             if not isinstance(getattr(self, use), Clearance):
                 raise ConfigError(f"SafetyModel.{use} must be a Clearance, got {getattr(self, use)!r}")
@@ -323,11 +334,27 @@ class CostFunction:
         path = np.stack([v0 * t - 0.5 * a * t**2, np.zeros_like(t)], axis=1)  # (N, 2)
         return torch.as_tensor(self.basis.fit(path), dtype=torch.float32)
 
+    def escapes(self, scene: Scene) -> torch.Tensor:
+        """(A, 2, n+1) the escape manoeuvres: from the current forward speed (turn rate 0), steer within the
+        dynamic window (`baselines.common.pursuit_path`, the velocity baselines' unicycle) towards a heading of
+        ESCAPE_HEADINGS degrees at ESCAPE_SPEEDS times v_max, fitted to the basis like the stop."""
+        from crowdfm.planning.baselines.common import SteerConfig, pursuit_path  # common imports this module
+
+        paths = []
+        for speed in ESCAPE_SPEEDS:
+            for heading in ESCAPE_HEADINGS:
+                a = np.deg2rad(heading)
+                desired = speed * self.robot.v_max * np.array([np.cos(a), np.sin(a)])
+                paths.append(pursuit_path(lambda *_, d=desired: d, max(scene.velocity, 0.0), 0.0, SteerConfig(),
+                                          self.robot, ESCAPE_DT, self.basis.times))  # (N, 2)
+        return torch.as_tensor(self.basis.fit(np.stack(paths)), dtype=torch.float32)
+
     def select(self, coeffs: torch.Tensor, rank: torch.Tensor, scene: Scene) -> "Choice":
         """The selection rule of `cem` and the Crowd-FM planners. Tiers, first that has a candidate wins:
         "margin"  collision-free with clearance >= prefer (only when prefer > 0), best rank among them;
         "free"    collision-free, best rank;
-        "evade"   none free and evade: the largest evasion score among the candidates and the straight stop;
+        "evade"   none free and evade: the largest evasion score among the candidates, the escape manoeuvres
+                  (with `escapes`) and the straight stop;
         "rank"    none free, no evade: the best rank."""
         free, clearance = self.collision_free(coeffs, scene)
         if bool(free.any()):
@@ -339,12 +366,13 @@ class CostFunction:
             return Choice(int(free_first(rank, pool)[0]), tier, free, clearance, coeffs)
         if not self.safety.evade:
             return Choice(int(free_first(rank, free)[0]), "rank", free, clearance, coeffs)
-        options = torch.cat([coeffs, self.stop(scene)[None].to(coeffs.dtype)])  # (E + 1, 2, n+1): the stop is last
+        extra = [self.escapes(scene)] if self.safety.escapes else []  # (A, 2, n+1)
+        extra = torch.cat(extra + [self.stop(scene)[None]]).to(coeffs.dtype)  # (A + 1, 2, n+1): the stop is last
+        options = torch.cat([coeffs, extra])  # (E + A + 1, 2, n+1)
         score = self.evasion(options, scene)
         best = int(torch.argmax(score))
-        _, stop_clearance = self.collision_free(options[-1:], scene)
-        return Choice(best, "evade", torch.cat([free, free.new_zeros(1)]), torch.cat([clearance, stop_clearance]),
-                      options)
+        extra_free, extra_clearance = self.collision_free(extra, scene)
+        return Choice(best, "evade", torch.cat([free, extra_free]), torch.cat([clearance, extra_clearance]), options)
 
 
 @dataclass(frozen=True)
@@ -360,7 +388,8 @@ class Choice:
     clearance: torch.Tensor
     """(E',) their clearance beyond the "free" distance over the horizon, m"""
     candidates: torch.Tensor
-    """(E', 2, n+1) the candidates chosen from: the ones given, plus the straight stop last in the "evade" tier"""
+    """(E', 2, n+1) the candidates chosen from: the ones given, plus in the "evade" tier the escape manoeuvres (with
+    `SafetyModel.escapes`) and the straight stop last"""
 
 
 # ---------------------------------------------------------------------------------------------- Plan.safe
