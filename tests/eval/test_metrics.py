@@ -107,7 +107,10 @@ def test_plan_ms_median_and_episode_metrics_keys():
     assert metrics.plan_ms_p99(make_trace(np.zeros((9, 2)))) is None
     assert list(metrics.episode_metrics(trace)) == [
         "outcome", "time", "path_length", "mean_speed", "min_ped_distance", "personal_space_violation",
-        "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact", "pedestrians"]
+        "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact", "pedestrians", "tiers"]
+    assert metrics.tier_counts(trace) is None  # no planner tiers recorded
+    tiered = make_trace(np.zeros((9, 2)), **kw, plan_tier=["free", "evade-escape", "free"])
+    assert metrics.tier_counts(tiered) == {"evade-escape": 1, "free": 2}
 
 
 @settings(max_examples=40, deadline=None)

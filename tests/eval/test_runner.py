@@ -18,7 +18,7 @@ from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 SMALL = dict(planner="dwa", scenario="corridor", episodes=2, seed=3, agents=4, time_limit=20.0)
 EPISODE_KEYS = ["episode", "seed", "outcome", "time", "path_length", "mean_speed", "min_ped_distance",
                 "personal_space_violation", "stalled_time", "jerk", "spl", "plan_ms_median", "plan_ms_p99", "contact",
-                "pedestrians"]
+                "pedestrians", "tiers"]
 
 
 def test_parse_overrides():
@@ -351,3 +351,14 @@ def test_a_world_without_a_robot_picks_start_and_goal_from_the_seed_and_records_
     with pytest.raises(SystemExit) as bad:  # neither two numbers nor auto: tyro's usage error
         main(["run", "--planner", "orca", "--scenario", "plaza", "--out", str(tmp_path / "d"), "--start", "far"])
     assert bad.value.code == 2
+
+
+@pytest.mark.parametrize("info, want", [
+    ({}, ""), ({"tier": "free"}, "free"), ({"tier": "evade", "option": "escape"}, "evade-escape"),
+    ({"tier": "evade"}, "evade"), ({"tier": "margin", "option": "candidate"}, "margin")])
+def test_plan_log_records_the_deciding_tier(info, want):
+    log = PlanLog()
+    plan = Plan(coeffs=np.zeros((2, DEFAULT_BASIS.num_coeffs)), waypoints=np.zeros((DEFAULT_BASIS.num_samples, 2)),
+                safe=True, info=info)
+    log.add(0.0, np.zeros(3), plan, 1.0)
+    assert log.arrays()["plan_tier"].tolist() == [want]

@@ -146,7 +146,7 @@ def test_save_load_roundtrip_is_exact_and_atomic(tmp_path):
                        outcome="collision_wall", global_path=rng.normal(size=(5, 2)), plan_t=np.arange(3) * 0.1,
                        plan_waypoints=rng.normal(size=(3, 50, 2)), plan_candidates=rng.normal(size=(3, 4, 50, 2)),
                        plan_candidates_mask=rng.random((3, 4)) < 0.5, plan_safe=[True, False, True],
-                       plan_ms=[1.0, 2.0, 3.0])
+                       plan_ms=[1.0, 2.0, 3.0], plan_tier=["margin", "evade-stop", ""])
     path = trace.save(tmp_path / "traces" / "episode_0000.npz")
     assert sorted(p.name for p in path.parent.iterdir()) == ["episode_0000.npz"]  # no temporary file left
     back = Trace.load(path)
@@ -177,6 +177,15 @@ def test_malformed_fields_are_named(change, field):
     good = dict(vars(make_trace(line(5))))
     with pytest.raises(DataError, match=field):
         Trace(**{**good, **change})
+
+
+def test_a_trace_written_before_plan_tier_loads_with_empty_tiers(tmp_path):
+    trace = make_trace(line(5), plan_t=[0.0, 0.1], plan_waypoints=np.zeros((2, 5, 2)),
+                       plan_candidates=np.zeros((2, 0, 5, 2)), plan_candidates_mask=np.zeros((2, 0), bool),
+                       plan_safe=[True, True], plan_ms=[1.0, 2.0])
+    old = {name: value for name, value in vars(trace).items() if name != "plan_tier"}
+    np.savez(tmp_path / "old.npz", **old)
+    assert Trace.load(tmp_path / "old.npz").plan_tier.tolist() == ["", ""]
 
 
 def test_load_rejects_garbage_and_missing_fields(tmp_path):

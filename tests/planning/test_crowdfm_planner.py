@@ -253,6 +253,10 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
     scene = p.cost.scene(obs.sanitized())
     score = p.cost.evasion(torch.as_tensor(plan.candidates), scene)
     assert plan.chosen == int(torch.argmax(score))
+    assert plan.info["option"] == ("candidate" if plan.chosen < K else "stop")
+    escaping = planner("crowdfm-cost", checkpoint, safety=SafetyModel(evade=True, escapes=True)).plan(obs)
+    assert escaping.info["tier"] == "evade" and len(escaping.candidates) > K + 1  # the escape manoeuvres joined
+    assert escaping.info["option"] in ("candidate", "escape", "stop")
 
 
 def test_frozen_and_eager_networks_plan_alike(checkpoint):

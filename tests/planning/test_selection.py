@@ -403,6 +403,7 @@ def test_escapes_win_the_evasion_when_candidates_and_the_stop_are_caught():
     assert old.tier == new.tier == "evade"
     assert len(new.candidates) == len(cands) + len(selection.ESCAPE_SPEEDS) * len(selection.ESCAPE_HEADINGS) + 1
     assert len(cands) <= new.index < len(new.candidates) - 1  # an escape, not a candidate or the stop
+    assert new.option(len(cands)) == "escape" and old.option(len(cands)) in ("candidate", "stop")
     old_best = float(without.evasion(old.candidates, scene).max())
     assert float(with_escapes.evasion(new.candidates[new.index:new.index + 1], scene)[0]) > old_best + 0.2
     assert torch.equal(new.candidates[-1], old.candidates[-1])  # the stop is still the last option

@@ -208,7 +208,15 @@ def episode_metrics(trace: Trace) -> dict:
         "plan_ms_p99": plan_ms_p99(trace),
         "contact": contact(trace),
         "pedestrians": pedestrian_counts(trace),
+        "tiers": tier_counts(trace),
     }
+
+
+def tier_counts(trace: Trace) -> dict | None:
+    """{tier: planning cycles it decided} over the episode (`Trace.plan_tier`, e.g. "margin", "free",
+    "evade-escape"); None when the planner reports no tiers."""
+    tiers = [str(t) for t in trace.plan_tier if t]
+    return {t: tiers.count(t) for t in sorted(set(tiers))} or None
 
 
 def collision_causes(episodes: list[dict]) -> dict:

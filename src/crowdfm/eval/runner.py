@@ -267,11 +267,19 @@ def _to_world(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ np.array([[c, s], [-s, c]]) + pose[:2]
 
 
+def plan_tier(plan: Plan) -> str:
+    """The trace's record of which selection rule chose `plan` (`Trace.plan_tier`): info["tier"], "evade" with the
+    option it took; "" when the planner reports no tier."""
+    info = plan.info if isinstance(getattr(plan, "info", None), dict) else {}
+    tier = str(info.get("tier", ""))
+    return f"{tier}-{info['option']}" if tier == "evade" and "option" in info else tier
+
+
 class PlanLog:
     """Per control step: time, chosen waypoints and up to MAX_CANDIDATES candidates (world frame), safe, ms."""
 
     def __init__(self):
-        self.rows: list[tuple[float, np.ndarray, np.ndarray, bool, float]] = []
+        self.rows: list[tuple[float, np.ndarray, np.ndarray, bool, float, str]] = []
 
     def add(self, t: float, pose: np.ndarray, plan: Plan, ms: float) -> None:
         waypoints = np.asarray(plan.waypoints, np.float64)  # (N, 2) ego
@@ -281,7 +289,7 @@ class PlanLog:
             if len(coeffs) > MAX_CANDIDATES:
                 coeffs = coeffs[np.linspace(0, len(coeffs) - 1, MAX_CANDIDATES).round().astype(int)]
             cands = _basis(coeffs.shape[-1] - 1, len(waypoints)).positions(coeffs)  # (K', N, 2)
-        self.rows.append((t, _to_world(pose, waypoints), _to_world(pose, cands), bool(plan.safe), ms))
+        self.rows.append((t, _to_world(pose, waypoints), _to_world(pose, cands), bool(plan.safe), ms, plan_tier(plan)))
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The plan_* fields of a Trace; candidates padded to the most any cycle had, with a mask."""
@@ -299,6 +307,7 @@ class PlanLog:
             "plan_candidates_mask": mask,
             "plan_safe": np.array([r[3] for r in self.rows], bool),
             "plan_ms": np.array([r[4] for r in self.rows]),
+            "plan_tier": np.array([r[5] for r in self.rows], np.str_),
         }
 
 

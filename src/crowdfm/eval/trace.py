@@ -31,9 +31,11 @@ _PRIORITY = ("collision_pedestrian", "collision_wall", "success", "timeout")
 TIME_EPS = 1e-9
 """timeout tolerance on the accumulated simulation time (the world uses the same)"""
 
-_DTYPES = {"ped_valid": bool, "plan_candidates_mask": bool, "plan_safe": bool,
+_DTYPES = {"ped_valid": bool, "plan_candidates_mask": bool, "plan_safe": bool, "plan_tier": np.str_,
            "plan_waypoints": np.float32, "plan_candidates": np.float32}
 """array fields that are not float64: masks, and the plans (for drawing only: float32 halves the file)"""
+_OPTIONAL = ("plan_tier",)
+"""fields that traces written before them lack (they load with the field's default)"""
 _SCALARS = ("robot_radius", "ped_collision_distance", "goal_radius", "time_limit", "shortest_path_length")
 
 
@@ -78,6 +80,10 @@ class Trace:
     """(C,) bool, the plan's safe flag"""
     plan_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """(C,) wall time of each plan() call, ms"""
+    plan_tier: np.ndarray = field(default_factory=lambda: np.zeros(0, np.str_))
+    """(C,) str: which selection rule chose the plan (`Plan.info["tier"]`; "evade" as "evade-candidate",
+    "evade-escape" or "evade-stop" by the option taken), "" for planners without tiers and in traces written
+    before the field existed"""
 
     def __post_init__(self):
         for f in fields(self):
@@ -109,7 +115,9 @@ class Trace:
         self._check("plan_waypoints", w.ndim == 3 and w.shape[0] == C and w.shape[2] == 2, f"({C}, N, 2)", w.shape)
         self._check("plan_candidates", c.ndim == 4 and c.shape[0] == C and c.shape[2:] == (w.shape[1], 2),
                     f"({C}, K, {w.shape[1]}, 2)", c.shape)
-        for name in ("plan_safe", "plan_ms"):
+        if len(self.plan_tier) == 0 and C > 0:  # a planner without tiers, or a trace older than the field
+            self.plan_tier = np.full(C, "", np.str_)
+        for name in ("plan_safe", "plan_ms", "plan_tier"):
             self._check(name, getattr(self, name).shape == (C,), f"({C},)", getattr(self, name).shape)
         self._check("plan_candidates_mask", self.plan_candidates_mask.shape == c.shape[:2], str(c.shape[:2]),
                     self.plan_candidates_mask.shape)
@@ -168,10 +176,10 @@ class Trace:
                 values = {name: data[name] for name in data.files}
         except (OSError, ValueError, EOFError, KeyError, zlib.error, zipfile.BadZipFile) as e:
             raise DataError(f"cannot read trace {path}: {e}") from e
-        missing = [f.name for f in fields(cls) if f.name not in values]
+        missing = [f.name for f in fields(cls) if f.name not in values and f.name not in _OPTIONAL]
         if missing:
             raise DataError(f"trace {path} lacks fields {missing}")
-        values = {f.name: values[f.name] for f in fields(cls)}
+        values = {f.name: values[f.name] for f in fields(cls) if f.name in values}
         return cls(**values)
 
 

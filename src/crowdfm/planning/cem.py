@@ -190,7 +190,8 @@ class CEMPlanner:
             timings=out.timings,
             info={"residual": float(out.residuals[best]) if best < len(out.residuals) else 0.0,
                   "clearance": float(choice.clearance[best]), "clearance_safe_horizon": clearance_now,
-                  "num_collision_free": int(out.free.sum()), "tier": choice.tier, "warm_start": warm is not None},
+                  "num_collision_free": int(out.free.sum()), "tier": choice.tier,
+                  "option": choice.option(len(out.coeffs)), "warm_start": warm is not None},
         )
 
     def expert_modes(self, observation: Observation, max_modes: int = 8, min_distance: float = 0.5):

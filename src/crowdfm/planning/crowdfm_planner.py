@@ -281,7 +281,8 @@ def choose_plan(obs: Observation, xi: torch.Tensor, residual: torch.Tensor, rank
         timings=timings,
         info={"residual": float(residual[best]) if best < len(residual) else 0.0,
               "clearance": float(choice.clearance[best]), "clearance_safe_horizon": clearance_now,
-              "num_collision_free": int(choice.free[:len(rank)].sum()), "tier": choice.tier},
+              "num_collision_free": int(choice.free[:len(rank)].sum()), "tier": choice.tier,
+              "option": choice.option(len(rank))},
     )
 
 

@@ -391,6 +391,13 @@ class Choice:
     """(E', 2, n+1) the candidates chosen from: the ones given, plus in the "evade" tier the escape manoeuvres (with
     `SafetyModel.escapes`) and the straight stop last"""
 
+    def option(self, given: int) -> str:
+        """What kind of row was chosen, of the `given` candidates passed to `select`: "candidate", "escape" (an
+        escape manoeuvre) or "stop" (the straight stop, last in the "evade" tier)."""
+        if self.index < given:
+            return "candidate"
+        return "stop" if self.tier == "evade" and self.index == len(self.candidates) - 1 else "escape"
+
 
 # ---------------------------------------------------------------------------------------------- Plan.safe
 def plan_safety(coeffs, obs: Observation, safety: SafetyModel = SafetyModel(), robot: RobotSpec = RobotSpec(),
