@@ -104,7 +104,7 @@ def test_sweep_files_json_and_yaml(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ numbers
-def _fake_cell(out, cell, outcomes, times=None, plan_ms=None):
+def _fake_cell(out, cell, outcomes, times=None, plan_ms=None, tiers=None):
     """A cell folder with results.json rows for `outcomes` (one per seed from cell.seed) and plan_ms traces."""
     folder = out / cell.folder
     rows = []
@@ -114,7 +114,8 @@ def _fake_cell(out, cell, outcomes, times=None, plan_ms=None):
         rows.append({"episode": i, "seed": cell.seed + i, "outcome": outcome, "time": (times or [10.0] * 99)[i],
                      "path_length": 8.0, "mean_speed": 0.8, "min_ped_distance": 1.0 + i, "personal_space_violation": 0.1,
                      "stalled_time": 0.0, "jerk": 2.0, "spl": 0.9 if outcome == "success" else 0.0,
-                     "plan_ms_median": 5.0, "plan_ms_p99": 9.0, "contact": contact})
+                     "plan_ms_median": 5.0, "plan_ms_p99": 9.0, "contact": contact,
+                     **({} if tiers is None else {"tiers": tiers[i]})})
         if plan_ms is not None:
             (folder / "traces").mkdir(parents=True, exist_ok=True)
             np.savez(folder / "traces" / f"episode_{i:04d}.npz", plan_ms=np.asarray(plan_ms[i], float))
@@ -148,6 +149,21 @@ def test_table_numbers_wilson_mcnemar_and_pooled_plan_times(tmp_path):
     tex = B.latex(numbers, "provenance line")
     assert r"\toprule" in tex and r"\bottomrule" in tex and r"\textbf{0.67}" in tex and "corridor" in tex
     assert tex.count(r"\begin{tabular}") == 2
+    assert "selection tier" not in md  # no cell recorded tiers
+
+
+def test_tier_shares_are_summed_over_episodes_and_tabled(tmp_path):
+    (table,) = B.resolve({"episodes": 2, "planners": ["goal", "dwa"], "worlds": ["corridor"], "reference": "dwa"}, "t")
+    goal, dwa = table.cells
+    _fake_cell(tmp_path, goal, ["success", "success"],
+               tiers=[{"free": 6, "evade-escape": 2}, {"margin": 1, "free": 1}])
+    _fake_cell(tmp_path, dwa, ["success", "success"])
+    numbers = B.table_numbers(tmp_path, table, B.unique_cells([table]))
+    g, d = numbers["rows"]
+    assert g["tiers"] == {"free": 7, "evade-escape": 2, "margin": 1} and d["tiers"] is None
+    md = B.markdown(numbers, "provenance line")
+    assert "| world | planner | margin % | free % | evade-escape % |" in md
+    assert "| corridor | goal | 10.0 | 70.0 | 20.0 |" in md and "| corridor | dwa |" not in md.split("selection tier")[1]
 
 
 def test_reference_from_another_table_pairs_on_the_same_world(tmp_path):

@@ -352,7 +352,17 @@ def _cell_stats(out: Path, cell: Cell) -> dict:
         "success_by_seed": {int(e["seed"]): e["outcome"] == "success" for e in rows},
         "times_to_goal": [e["time"] for e in wins],
         "agents_placed": results.get("agents"),
+        "tiers": _tier_totals(rows),
     }
+
+
+def _tier_totals(rows: list[dict]) -> dict | None:
+    """{tier: planning cycles it decided} summed over the episodes (their "tiers"); None when none has any."""
+    total: dict[str, int] = {}
+    for e in rows:
+        for tier, n in (e.get("tiers") or {}).items():
+            total[tier] = total.get(tier, 0) + int(n)
+    return total or None
 
 
 def table_numbers(out: Path, table: Table, all_cells: dict[str, Cell]) -> dict:
@@ -405,6 +415,10 @@ CAUSE_COLUMNS = ["world", "planner", "ped. coll.", "wall coll.", "ped. into stan
                  "robot-dominated", "robot speed at contact m/s (median)", "robot share (mean)"]
 
 
+TIER_ORDER = ["margin", "free", "evade-candidate", "evade-escape", "evade-stop", "evade", "rank"]
+"""the order of the selection tiers' columns (`CostFunction.select`; others follow in name order)"""
+
+
 def _main_cells(r: dict) -> list[str]:
     ci = r.get("success_ci95") or [0.0, 1.0]
     return [_group(r), r["label"], str(r["episodes"]),
@@ -434,6 +448,16 @@ def markdown(numbers: dict, provenance: str) -> str:
               "standing: robot < 0.1 m/s):", "", "| " + " | ".join(CAUSE_COLUMNS) + " |", "|" + "---|" * len(CAUSE_COLUMNS)]
     for r in numbers["rows"]:
         lines.append("| " + " | ".join(_cause_cells(r)) + " |")
+    tiered = [r for r in numbers["rows"] if r.get("tiers")]
+    if tiered:
+        names = sorted({t for r in tiered for t in r["tiers"]}, key=lambda t: (TIER_ORDER + [t]).index(t))
+        head = ["world", "planner"] + [f"{t} %" for t in names]
+        lines += ["", "Which selection tier decided the planning cycles (share of all cycles; evade split by the option "
+                  "taken):", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in tiered:
+            n = sum(r["tiers"].values())
+            lines.append("| " + " | ".join([_group(r), r["label"]] + [
+                _f(100 * r["tiers"].get(t, 0) / n, ".1f") for t in names]) + " |")
     for note in numbers["notes"]:
         lines += ["", f"Note: {note}"]
     return "\n".join(lines) + "\n"
