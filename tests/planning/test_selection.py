@@ -412,3 +412,25 @@ def test_escapes_win_the_evasion_when_candidates_and_the_stop_are_caught():
 def test_safety_model_escapes_must_be_a_bool():
     with pytest.raises(CrowdFMError, match="escapes"):
         SafetyModel(escapes=1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), growth=st.floats(0.0, 0.5))
+def test_free_test_margin_grows_with_look_ahead_around_pedestrians_only(seed, growth):
+    """Clearance with `ped_growth` against a plain loop: the pedestrian's free distance is 0.55 + growth * t at
+    basis time t, a point's stays 0.3."""
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    rng = np.random.default_rng(seed)
+    point, ped = rng.uniform(-3, 3, 2), np.r_[rng.uniform(-3, 3, 2), rng.uniform(-1, 1, 2)]
+    obs = observation([point], [ped])
+    cost = CostFunction(safety=SafetyModel(ped_growth=growth))
+    scene = cost.scene(obs)
+    cands = lines_to(rng.uniform(-4, 4, (3, 2)))
+    free, clearance = cost.collision_free(cands, scene)
+    for c, got, ok in zip(cands.numpy(), clearance.numpy(), free.numpy()):
+        pos = DEFAULT_BASIS.positions(c.astype(np.float64))
+        want = min(min(math.dist(pos[k], point) - 0.3,
+                       math.dist(pos[k], ped[:2] + ped[2:] * t) - (0.55 + growth * t))
+                   for k, t in enumerate(DEFAULT_BASIS.times))
+        assert got == pytest.approx(want, abs=1e-4) and ok == (got >= 0)

@@ -85,6 +85,11 @@ class SafetyModel:
     """margins of the collision-free test"""
     guidance: Clearance = field(default_factory=lambda: Clearance(ped=0.1, point=0.3))
     """margins of the flow guidance's hinge"""
+    ped_growth: float = 0.0
+    """m per second of look-ahead added to the "free" margin around pedestrians (collision-free test, margin tier,
+    evasion score): the constant-velocity prediction's error grows with look-ahead (`bench/prediction_error.py`:
+    its median grows at ~0.15 m/s on ETH/UCY and 0.18-0.27 m/s in the PEDSIM worlds, its p90 at 0.43 and
+    0.48-0.75 m/s); 0: the same margin at every time"""
     prefer: float = 0.0
     """selection: among the collision-free candidates, those keeping this much more than the "free" distance come
     first (the "margin" tier), m; 0: no such tier"""
@@ -108,7 +113,7 @@ class SafetyModel:
 
     def __post_init__(self):
         _check_nonnegative("SafetyModel", ped_radius=self.ped_radius, point_radius=self.point_radius,
-                           prefer=self.prefer, evade_slack=self.evade_slack, ghost_radius=self.ghost_radius)
+                           ped_growth=self.ped_growth, prefer=self.prefer, evade_slack=self.evade_slack, ghost_radius=self.ghost_radius)
         for name in ("evade_horizon", "safe_horizon"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
@@ -139,6 +144,13 @@ class SafetyModel:
         """Per slot the centre distance `use` asks for, robot radius + body + margin (..., O)."""
         return robot.radius + self.body(obstacles, use)
 
+    def free_distance(self, obstacles: ObstacleSet, robot: RobotSpec, times: torch.Tensor) -> torch.Tensor:
+        """(O, N) the collision-free test's centre distance per slot at each of `times` (N,) s: the "free" distance,
+        plus `ped_growth` per second of look-ahead for pedestrian slots."""
+        base = self.distance(obstacles, "free", robot)  # (O,)
+        is_ped = torch.zeros_like(base)
+        is_ped[obstacles.num_static:] = 1.0
+        return base[:, None] + self.ped_growth * is_ped[:, None] * times.to(base.dtype)[None]
 
 # ---------------------------------------------------------------------------------------------- cost terms
 def sq_dist(positions: torch.Tensor, obstacles_xy: torch.Tensor) -> torch.Tensor:
@@ -252,7 +264,8 @@ class Scene:
     hinge_distance: torch.Tensor
     """(O,) the collision hinge's circle radius per slot (safety use "projection")"""
     free_distance: torch.Tensor
-    """(O,) the collision-free test's centre distance per slot (safety use "free")"""
+    """(O, N) the collision-free test's centre distance per slot and basis time (safety use "free", growing with
+    look-ahead by `SafetyModel.ped_growth` around pedestrians)"""
     velocity: float
     """the robot's forward speed, m/s (the stop option of evasion brakes from it)"""
 
@@ -286,7 +299,7 @@ class CostFunction:
             positions=obstacles.predict(self._times)[None],
             reference=torch.stack([torch.zeros(2), self.reference_end(obs)]),
             hinge_distance=self.safety.distance(obstacles, "projection", self.robot),
-            free_distance=self.safety.distance(obstacles, "free", self.robot),
+            free_distance=self.safety.free_distance(obstacles, self.robot, self._times),
             velocity=float(obs.velocity[0]),
         )
 
@@ -305,8 +318,7 @@ class CostFunction:
     def collision_free(self, coeffs: torch.Tensor, scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
         """(free (E,) bool, clearance (E,) m): the smallest centre distance beyond the "free" one over the whole
         horizon against every obstacle of the scene; free where it is >= 0."""
-        clearance = min_clearance(self.basis.positions_torch(coeffs), scene.positions, scene.obstacles.mask[None],
-                                  scene.free_distance)
+        clearance = self.clearance_profile(coeffs, scene).amin(dim=1)  # (E,)
         return clearance >= 0, clearance
 
     def clearance_profile(self, coeffs: torch.Tensor, scene: Scene) -> torch.Tensor:
@@ -315,7 +327,7 @@ class CostFunction:
         positions = self.basis.positions_torch(coeffs)  # (E, N, 2)
         if scene.positions.shape[1] == 0:
             return positions.new_full(positions.shape[:2], float("inf"))
-        gap = torch.sqrt(sq_dist(positions, scene.positions)) - _slots(scene.free_distance, positions)  # (E, O, N)
+        gap = torch.sqrt(sq_dist(positions, scene.positions)) - scene.free_distance.to(positions.dtype)[None]  # (E, O, N)
         return gap.masked_fill(~scene.obstacles.mask[None, :, None], float("inf")).amin(dim=1)
 
     def evasion(self, coeffs: torch.Tensor, scene: Scene) -> torch.Tensor:
