@@ -10,7 +10,7 @@ import numpy as np
 from crowdfm import provenance
 
 KEYS = {"platform", "processor", "python", "cpu_count", "cpu_affinity", "load_average", "numpy", "torch",
-        "torch_threads", "omp_num_threads", "crowdfm_commit", "time"}
+        "torch_threads", "omp_num_threads", "crowdfm_commit", "cpu_model", "time"}
 
 
 def test_machine_keys_and_json():
@@ -21,6 +21,21 @@ def test_machine_keys_and_json():
     assert m["load_average"] is None or (len(m["load_average"]) == 3 and all(x >= 0 for x in m["load_average"]))
     assert m["omp_num_threads"] == os.environ.get("OMP_NUM_THREADS")
     assert m["time"].endswith("+00:00")
+    assert m["cpu_model"] is None or (isinstance(m["cpu_model"], str) and m["cpu_model"])
+
+
+def test_cpu_model_reads_the_first_model_name_line(tmp_path, monkeypatch):
+    import builtins
+
+    fake = tmp_path / "cpuinfo"
+    fake.write_text("processor\t: 0\nmodel name\t: Some CPU 9000\nprocessor\t: 1\nmodel name\t: Other\n")
+    real_open = builtins.open
+    monkeypatch.setattr(builtins, "open", lambda path, *a, **k: real_open(fake if path == "/proc/cpuinfo" else path, *a, **k))
+    assert provenance.cpu_model() == "Some CPU 9000"
+    fake.write_text("processor\t: 0\n")
+    assert provenance.cpu_model() is None
+    fake.unlink()
+    assert provenance.cpu_model() is None
 
 
 def test_torch_only_when_imported(monkeypatch):

@@ -31,14 +31,28 @@ def _commit() -> str | None:
         return None
 
 
+def cpu_model() -> str | None:
+    """The first "model name" line of /proc/cpuinfo (Linux), None where it cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.lower().startswith("model name") and ":" in line:
+                    return line.split(":", 1)[1].strip() or None
+    except OSError:
+        pass
+    return None
+
+
 def machine() -> dict:
     """Where the numbers were made.
 
     Keys: platform, processor, python, cpu_count, cpu_affinity (the cores this process may use, None where the OS
     does not say), load_average ([1, 5, 15 min], None where the OS has none), numpy, torch and torch_threads
     (torch's version and thread count now; None when torch is not imported: it is not imported for this),
-    omp_num_threads (the environment variable, None when unset), crowdfm_commit (None outside a git checkout) and
-    time (UTC, ISO 8601).
+    omp_num_threads (the environment variable, None when unset), crowdfm_commit (None outside a git checkout),
+    cpu_model (the CPU's model name from /proc/cpuinfo, None where there is none: closed-loop episodes are chaotic,
+    and the same code on another CPU model rounds floats differently and can end an episode differently) and time
+    (UTC, ISO 8601).
     """
     import numpy as np
 
@@ -50,6 +64,7 @@ def machine() -> dict:
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
         "python": platform.python_version(),
         "cpu_count": os.cpu_count(),
         "cpu_affinity": affinity,

@@ -560,7 +560,8 @@ def plots(numbers: dict, folder: Path) -> list[Path]:
 # ------------------------------------------------------------------------------------------------ provenance
 def _provenance_line(command: str, m: dict) -> str:
     load = " ".join(str(x) for x in m["load_average"]) if m.get("load_average") else "-"
-    return (f"Made by `{command}` on {m['platform']}, Python {m['python']}, {m['cpu_count']} CPUs, load average "
+    cpu = f" ({m['cpu_model']})" if m.get("cpu_model") else ""
+    return (f"Made by `{command}` on {m['platform']}, Python {m['python']}, {m['cpu_count']} CPUs{cpu}, load average "
             f"{load} at the start (crowdfm {m.get('crowdfm_commit') or 'unknown commit'}, {m['time']}).")
 
 
