@@ -105,7 +105,8 @@ def test_sweep_files_json_and_yaml(tmp_path):
 
 # ------------------------------------------------------------------------------------------------ numbers
 def _fake_cell(out, cell, outcomes, times=None, plan_ms=None, tiers=None):
-    """A cell folder with results.json rows for `outcomes` (one per seed from cell.seed) and plan_ms traces."""
+    """A cell folder with results.json rows for `outcomes` (one per seed from cell.seed); `plan_ms`: per episode,
+    the (median, p99) of its planning times (default 5, 9 ms)."""
     folder = out / cell.folder
     rows = []
     for i, outcome in enumerate(outcomes):
@@ -114,22 +115,20 @@ def _fake_cell(out, cell, outcomes, times=None, plan_ms=None, tiers=None):
         rows.append({"episode": i, "seed": cell.seed + i, "outcome": outcome, "time": (times or [10.0] * 99)[i],
                      "path_length": 8.0, "mean_speed": 0.8, "min_ped_distance": 1.0 + i, "personal_space_violation": 0.1,
                      "stalled_time": 0.0, "jerk": 2.0, "spl": 0.9 if outcome == "success" else 0.0,
-                     "plan_ms_median": 5.0, "plan_ms_p99": 9.0, "contact": contact,
+                     "plan_ms_median": (plan_ms or [(5.0, 9.0)] * 99)[i][0],
+                     "plan_ms_p99": (plan_ms or [(5.0, 9.0)] * 99)[i][1], "contact": contact,
                      **({} if tiers is None else {"tiers": tiers[i]})})
-        if plan_ms is not None:
-            (folder / "traces").mkdir(parents=True, exist_ok=True)
-            np.savez(folder / "traces" / f"episode_{i:04d}.npz", plan_ms=np.asarray(plan_ms[i], float))
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "results.json").write_text(json.dumps({"agents": 2, "episodes": rows}))
 
 
-def test_table_numbers_wilson_mcnemar_and_pooled_plan_times(tmp_path):
+def test_table_numbers_wilson_mcnemar_and_plan_times(tmp_path):
     (table,) = B.resolve({"episodes": 6, "planners": ["goal", "dwa"], "worlds": ["corridor"], "reference": "dwa"}, "t")
     goal, dwa = table.cells
     S, C = "success", "collision_pedestrian"
     # paired by seed: goal alone succeeds on seeds 0, 1, 2; dwa alone on seed 5 -> 3:1
     _fake_cell(tmp_path, goal, [S, S, S, S, C, C], times=[10, 12, 14, 16, 1, 1],
-               plan_ms=[[1.0]] * 5 + [[float(k) for k in range(1, 101)]])
+               plan_ms=[(1.0, 2.0), (1.5, 2.0), (3.0, 4.0), (8.0, 40.0), (2.0, 3.0), (None, None)])
     _fake_cell(tmp_path, dwa, [C, C, C, S, C, S])
     numbers = B.table_numbers(tmp_path, table, B.unique_cells([table]))
     g, d = numbers["rows"]
@@ -137,11 +136,11 @@ def test_table_numbers_wilson_mcnemar_and_pooled_plan_times(tmp_path):
     assert g["success_ci95"] == list(wilson_interval(4, 6)) and g["collision_rate"] == pytest.approx(2 / 6)
     assert g["time"] == 13.0 and g["times_to_goal"] == [10, 12, 14, 16]
     assert g["min_ped_distance"] == pytest.approx(3.5) and g["spl"] == pytest.approx(0.6)
-    pooled = np.r_[np.ones(5), np.arange(1, 101)]
-    assert g["plan_ms_median"] == np.median(pooled) and g["plan_ms_p99"] == pytest.approx(np.percentile(pooled, 99))
+    # the median over the episodes of each one's median and p99 (an episode without planning cycles left out)
+    assert g["plan_ms_median"] == 2.0 and g["plan_ms_p99"] == 3.0
     assert g["mcnemar_vs_reference"] == {"pairs": 6, "only_a": 3, "only_b": 1, "p": mcnemar_exact(3, 1)}
     assert d["mcnemar_vs_reference"] is None  # the reference itself
-    assert d["plan_ms_median"] == 5.0 and d["plan_ms_p99"] == 9.0  # no traces: the episodes' own numbers
+    assert d["plan_ms_median"] == 5.0 and d["plan_ms_p99"] == 9.0
     assert g["collisions"]["pedestrian"] == 2 and g["collisions"]["standing_robot"] == 2
     md = B.markdown(numbers, "provenance line")
     line = next(row for row in md.splitlines() if row.startswith("| corridor | goal |"))

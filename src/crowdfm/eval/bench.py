@@ -33,9 +33,10 @@ run once. The folder:
 
 Per cell: success with its Wilson 95 % interval; collision and timeout rates; path length, time, speed and jerk
 averaged over the successful episodes; minimum distance to a pedestrian, personal-space intrusion (fraction of
-the time) and SPL averaged over all episodes; planning time median and 99th percentile over every planning cycle
-of the cell; collisions by cause (crowdfm.eval.metrics.collision_causes); and the exact McNemar test of success
-against the table's reference planner in the same world on the same seeds.
+the time) and SPL averaged over all episodes; planning time: the median over the cell's episodes of each episode's
+median and 99th percentile (from the results files, so that an archived cell, crowdfm.eval.archive, gives the same
+tables); collisions by cause (crowdfm.eval.metrics.collision_causes); and the exact McNemar test of success against
+the table's reference planner in the same world on the same seeds.
 """
 
 from __future__ import annotations
@@ -311,7 +312,9 @@ def unique_cells(tables: list[Table]) -> dict[str, Cell]:
 
 # ------------------------------------------------------------------------------------------------ numbers
 def _cell_stats(out: Path, cell: Cell) -> dict:
-    """The table entries of one cell from its results.json (first cell.episodes episodes) and traces."""
+    """The table entries of one cell from its results.json (first cell.episodes episodes) alone, so that a cell
+    whose traces were archived away (crowdfm.eval.archive) gives the same numbers. Planning time: the median over
+    the episodes of each episode's median and of each episode's 99th percentile."""
     path = out / cell.folder / "results.json"
     if not path.exists():
         return {"episodes": 0}
@@ -321,23 +324,10 @@ def _cell_stats(out: Path, cell: Cell) -> dict:
 
     s = summarize(rows)
     wins = [e for e in rows if e["outcome"] == "success"]
-    plan_ms = []
-    for e in rows:
-        trace = out / cell.folder / "traces" / f"episode_{e['episode']:04d}.npz"
-        try:
-            with np.load(trace, allow_pickle=False) as data:
-                plan_ms.append(np.asarray(data["plan_ms"], float))
-        except (OSError, KeyError, ValueError):
-            plan_ms = None  # a trace is missing: fall back to the episodes' own numbers below
-            break
-    if plan_ms is not None and sum(len(p) for p in plan_ms):
-        pooled = np.concatenate(plan_ms)
-        ms_median, ms_p99 = float(np.median(pooled)), float(np.percentile(pooled, 99))
-    else:
-        med = [e["plan_ms_median"] for e in rows if e.get("plan_ms_median") is not None]
-        p99 = [e["plan_ms_p99"] for e in rows if e.get("plan_ms_p99") is not None]
-        ms_median = float(np.median(med)) if med else None
-        ms_p99 = float(np.median(p99)) if p99 else None
+    med = [e["plan_ms_median"] for e in rows if e.get("plan_ms_median") is not None]
+    p99 = [e["plan_ms_p99"] for e in rows if e.get("plan_ms_p99") is not None]
+    ms_median = float(np.median(med)) if med else None
+    ms_p99 = float(np.median(p99)) if p99 else None
     return {
         **{k: s[k] for k in ("episodes", "success_rate", "success_ci95", "collision_rate", "timeout_rate",
                              "path_length", "time", "mean_speed")},
@@ -562,6 +552,18 @@ def _provenance_line(command: str, m: dict) -> str:
     load = " ".join(str(x) for x in m["load_average"]) if m.get("load_average") else "-"
     return (f"Made by `{command}` on {m['platform']}, Python {m['python']}, {m['cpu_count']} CPUs, load average "
             f"{load} at the start (crowdfm {m.get('crowdfm_commit') or 'unknown commit'}, {m['time']}).")
+
+
+def recorded_tables(record: dict, where: str) -> list[Table]:
+    """The tables of a bench.json (`record`) as its run resolved them ("resolved": every cell spelled out, with
+    the command line's overrides); DataError naming `where` when it has none."""
+    try:
+        return [Table(t["name"], t["title"], t["reference"],
+                      [Cell(**{**{k: v for k, v in c.items() if k != "folder"}, "config": _frozen(c["config"])})
+                       for c in t["cells"]], list(t["notes"]))
+                for t in record["resolved"]["tables"]]
+    except (KeyError, TypeError) as e:
+        raise DataError(f"{where} holds no resolved tables ({type(e).__name__}: {e})") from None
 
 
 def write_tables(out: Path, tables: list[Table], command: str, m: dict) -> str:
