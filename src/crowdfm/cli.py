@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("crowdfm.eval.demo:demo", "run the shipped planner in a crowded world and write results, trace, animation"),
     "run": ("crowdfm.eval.runner:run", "closed-loop episodes of one planner in one world"),
     "bench": ("crowdfm.eval.bench:bench", "a benchmark suite or sweep (resumable): every run, the tables and plots"),
+    "archive": ("crowdfm.eval.archive:archive", "a trace-free copy of a bench or run folder (to commit), that resumes"),
     "worlds": ("crowdfm.sim.scenario:worlds_command", "list the named worlds found on the scenario path"),
     "planners": ("crowdfm.planning.base:planners_command", "list the registered planners"),
     "generate-data": ("crowdfm.data.generate:generate_data", "make the expert dataset (resumable shards)"),

@@ -8,10 +8,14 @@ Episode i runs with seed S + i, so every planner meets the same crowd. The outpu
     DIR/episodes/episode_XXXX.json   per episode, its results; written after the trace, both atomically
     DIR/results.json                 all finished episodes and the summary, rebuilt after each episode
     DIR/renders/episode_XXXX.gif     with --render, and DIR/paths.png (all episodes' robot paths)
+    DIR/traces/archived.json         only in a copy made by `crowdfm archive` (crowdfm.eval.archive): the
+                                     episodes whose traces it left out, with the SHA-256 of trace and results file
 
 An episode whose results file parses and whose trace loads is not run again, so a killed run loses at most the
 episodes in progress; a damaged one is run again after a one-line warning, and temporary files of killed
-writers are deleted when the run resumes. Each planning process runs torch at `torch_threads` threads
+writers are deleted when the run resumes. An archived episode (listed in traces/archived.json, its trace gone)
+is done too, once its results file is the one archived (its SHA-256; else a DataError, nothing is deleted);
+what needs its trace (--render) says that it was archived away. Each planning process runs torch at `torch_threads` threads
 (crowdfm.threads).
 
 The loop is `prepare_run` (check, create or resume a folder, list its episodes to do) and `execute` (run the
@@ -40,7 +44,7 @@ from tqdm import tqdm
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.eval.metrics import episode_metrics, summarize
 from crowdfm.eval.trace import Trace
-from crowdfm.io import ensure_output_dir, remove_stale_temporaries, write_json_atomic
+from crowdfm.io import ensure_output_dir, file_sha256, remove_stale_temporaries, write_json_atomic
 from crowdfm.parallel import Executor, make_executor
 from crowdfm.planning.base import Plan, Planner, make_planner, planner_factory
 from crowdfm.planning.controller import Controller
@@ -354,25 +358,87 @@ def _write_json(path: Path, obj) -> None:
     write_json_atomic(path, obj, indent=1)
 
 
-def _is_done(out: Path, index: int) -> bool:
-    """Both files of the episode exist (`_check_episode` has verified them when the run started)."""
-    return (out / "traces" / f"{_name(index)}.npz").exists() and (out / "episodes" / f"{_name(index)}.json").exists()
+ARCHIVED = "archived.json"
+"""DIR/traces/ARCHIVED: {"episodes": {"episode_XXXX": {"trace_sha256", "trace_bytes", "json_sha256"}}}, the
+episodes whose traces `crowdfm archive` left out (written only by crowdfm.eval.archive)"""
 
 
-def _check_episode(out: Path, index: int) -> bool:
-    """Whether episode `index` is finished and intact: its results file parses as this episode's and its trace
-    loads. A damaged episode (killed mid-write by something other than this runner's atomic writes, a disk
-    error, an edit) gets one warning line and both its files are deleted, so that it runs again."""
-    trace_path, json_path = out / "traces" / f"{_name(index)}.npz", out / "episodes" / f"{_name(index)}.json"
-    if not (trace_path.exists() and json_path.exists()):
-        return False
+def archived_traces(out: Path) -> dict[str, dict]:
+    """The entries of DIR/traces/archived.json by episode name ({} in a folder that was not archived)."""
+    path = out / "traces" / ARCHIVED
+    if not path.exists():
+        return {}
     try:
-        try:
-            row = json.loads(json_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise DataError(f"{json_path} is unreadable ({e})") from None
-        if not (isinstance(row, dict) and row.get("episode") == index and isinstance(row.get("outcome"), str)):
-            raise DataError(f"{json_path} does not hold the results of episode {index}")
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DataError(f"{path} is unreadable ({e}); it lists the episodes whose traces were archived away, "
+                        "restore it from where the folder came from (e.g. git checkout)") from None
+    episodes = data.get("episodes") if isinstance(data, dict) else None
+    if not (isinstance(episodes, dict) and all(isinstance(e, dict) and {"trace_sha256", "json_sha256"} <= set(e)
+                                               for e in episodes.values())):
+        raise DataError(f"{path} must hold {{\"episodes\": {{NAME: {{\"trace_sha256\": ..., \"json_sha256\": ...}}}}}}")
+    return episodes
+
+
+def _is_done(out: Path, index: int, archived: dict[str, dict]) -> bool:
+    """The episode's results file exists, and its trace or its entry in `archived` (`archived_traces`);
+    `_check_episode` has verified them when the run started."""
+    return (out / "episodes" / f"{_name(index)}.json").exists() and (
+        (out / "traces" / f"{_name(index)}.npz").exists() or _name(index) in archived)
+
+
+def read_episode(json_path: Path, index: int) -> dict:
+    """The results row of episode `index` from its file; DataError naming the file when it is not one."""
+    try:
+        row = json.loads(json_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DataError(f"{json_path} is unreadable ({e})") from None
+    if not (isinstance(row, dict) and row.get("episode") == index and isinstance(row.get("outcome"), str)):
+        raise DataError(f"{json_path} does not hold the results of episode {index}")
+    return row
+
+
+def check_archived(out: Path, index: int, entry: dict) -> None:
+    """DataError unless episode `index`'s results file, and its trace where there is one, are the files whose
+    SHA-256 its archive entry (`archived_traces`) holds. Nothing is deleted: without the trace the episode cannot
+    be checked otherwise, and running it again in place would silently replace the archived result."""
+    manifest = out / "traces" / ARCHIVED
+    for path, key in ((out / "episodes" / f"{_name(index)}.json", "json_sha256"),
+                      (out / "traces" / f"{_name(index)}.npz", "trace_sha256")):
+        if key == "trace_sha256" and not path.exists():
+            continue
+        digest = file_sha256(path)
+        if digest != entry[key]:
+            raise DataError(f"{path} is not the file that was archived (sha256 {digest[:12]}..., {manifest} has "
+                            f"{key} {str(entry[key])[:12]}... for {_name(index)}): restore it (e.g. git checkout), "
+                            f"or delete {out / 'episodes' / (_name(index) + '.json')} and the {_name(index)} entry of "
+                            f"{manifest} to run episode {index} again")
+
+
+def load_trace(out: Path, index: int) -> Trace:
+    """The trace of episode `index` of run folder `out`; DataError saying so when it was archived away."""
+    path = out / "traces" / f"{_name(index)}.npz"
+    if not path.exists() and _name(index) in archived_traces(out):
+        raise DataError(f"the trace of episode {index} ({path}) was archived away (listed in "
+                        f"{out / 'traces' / ARCHIVED}); its results are kept, but what needs the trace (rendering, "
+                        "recomputing metrics) needs the run folder the archive was made from")
+    return Trace.load(path)
+
+
+def _check_episode(out: Path, index: int, archived: dict[str, dict]) -> bool:
+    """Whether episode `index` is finished and intact: its results file parses as this episode's and its trace
+    loads, or it is archived (`archived`: `archived_traces`) and its files are those archived (`check_archived`).
+    A damaged episode (killed mid-write by something other than this runner's atomic writes, a disk error, an
+    edit) gets one warning line and both its files are deleted, so that it runs again."""
+    trace_path, json_path = out / "traces" / f"{_name(index)}.npz", out / "episodes" / f"{_name(index)}.json"
+    if not _is_done(out, index, archived):
+        return False
+    if _name(index) in archived:
+        check_archived(out, index, archived[_name(index)])
+        if not trace_path.exists():
+            return True
+    try:
+        read_episode(json_path, index)
         Trace.load(trace_path)
     except DataError as e:
         print(f"crowdfm run: warning: {str(e).splitlines()[0]}; running episode {index} again", file=sys.stderr)
@@ -386,8 +452,8 @@ def run_episode(spec: RunSpec, out: str, index: int, render: bool) -> None:
     """The worker job: run episode `index` unless it is done (writing trace, then results), render if asked."""
     out = Path(out)
     trace_path = out / "traces" / f"{_name(index)}.npz"
-    if _is_done(out, index):
-        trace = Trace.load(trace_path)
+    if _is_done(out, index, archived_traces(out)):  # only its render is missing
+        trace = load_trace(out, index)
     else:
         trace = simulate_episode(spec.build_world(), spec.build_planner(), spec.seed + index)
         trace.save(trace_path)
@@ -400,32 +466,48 @@ def run_episode(spec: RunSpec, out: str, index: int, render: bool) -> None:
 
 
 def write_results(out: Path, header: dict, episodes: int) -> dict:
-    """Rebuild DIR/results.json from the finished episodes among 0 .. episodes-1."""
+    """Rebuild DIR/results.json from the finished (or archived) episodes among 0 .. episodes-1."""
+    archived = archived_traces(out)
     rows = [json.loads((out / "episodes" / f"{_name(i)}.json").read_text()) for i in range(episodes)
-            if _is_done(out, i)]
+            if _is_done(out, i, archived)]
     results = {**header, "episodes": rows, "summary": summarize(rows)}
     _write_json(out / "results.json", results)
     return results
 
 
-def _check_resume(out: Path, spec: RunSpec) -> None:
-    """Write DIR/run.json for a new run; for an existing one, refuse a different configuration. A field that an
-    older run.json lacks counts as its default (runs made before the field existed resume)."""
-    config = json.loads(json.dumps(dataclasses.asdict(spec)))
+def read_run_config(path: Path) -> dict:
+    """A run.json; DataError naming it when it is unreadable or not a JSON object."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DataError(f"{path} is unreadable ({e}), so this run cannot be checked against it; delete it "
+                        "to resume with this configuration, or use another --out") from None
+    if not isinstance(old, dict):
+        raise DataError(f"{path} must hold a JSON object, got {type(old).__name__}; delete it or use another --out")
+    return old
+
+
+def config_difference(old: dict, new: dict) -> str | None:
+    """The first RunSpec field on which two run.json configurations differ, or None; a field that one lacks
+    counts as its default (runs made before the field existed resume)."""
     defaults = {f.name: f.default for f in dataclasses.fields(RunSpec) if f.default is not dataclasses.MISSING}
+    for f in dataclasses.fields(RunSpec):
+        if old.get(f.name, defaults.get(f.name)) != new.get(f.name, defaults.get(f.name)):
+            return f.name
+    return None
+
+
+def _check_resume(out: Path, spec: RunSpec) -> None:
+    """Write DIR/run.json for a new run; for an existing one, refuse a different configuration
+    (`config_difference`)."""
+    config = json.loads(json.dumps(dataclasses.asdict(spec)))
     path = out / "run.json"
     if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise DataError(f"{path} is unreadable ({e}), so this run cannot be checked against it; delete it "
-                            "to resume with this configuration, or use another --out") from None
-        if not isinstance(old, dict):
-            raise DataError(f"{path} must hold a JSON object, got {type(old).__name__}; delete it or use another --out")
-        for key, value in config.items():
-            if old.get(key, defaults.get(key)) != value:
-                raise ConfigError(f"{path} was written for {key}={old.get(key)!r}, this run has {key}={value!r}; "
-                                  "use another --out to start a new run")
+        old = read_run_config(path)
+        key = config_difference(old, config)
+        if key is not None:
+            raise ConfigError(f"{path} was written for {key}={old.get(key)!r}, this run has {key}={config[key]!r}; "
+                              "use another --out to start a new run")
     else:
         _write_json(path, config)
 
@@ -499,8 +581,14 @@ def prepare_run(spec: RunSpec, out: str, episodes: int, render: bool = False) ->
         header["sources"] = [{"cluster": i, "n": c.n} for i, c in enumerate(sc.agents) if c.spawning]
         header["spawn_period"] = sc.spawn_period
         header["sinks"] = sorted(w.id for w in sc.waypoints.values() if w.behaviour == SINK)
-    todo = [i for i in range(episodes)
-            if not _check_episode(out_dir, i) or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
+    archived = archived_traces(out_dir)
+    gone = [i for i in range(episodes) if _name(i) in archived and not (out_dir / "traces" / f"{_name(i)}.npz").exists()]
+    if render and gone:
+        raise DataError(f"--render needs every episode's trace, and those of episode{'s' * (len(gone) > 1)} "
+                        f"{', '.join(map(str, gone))} of {out_dir} were archived away (listed in traces/{ARCHIVED}); "
+                        "render in the run folder the archive was made from, or run without --render")
+    todo = [i for i in range(episodes) if not _check_episode(out_dir, i, archived)
+            or (render and not (out_dir / "renders" / f"{_name(i)}.gif").exists())]
     return RunFolder(spec, out_dir, header, episodes, todo, render)
 
 
@@ -594,7 +682,7 @@ def run(
     if render:
         from crowdfm.viz.run_plot import plot_run
 
-        plot_run([Trace.load(folder.out / "traces" / f"{_name(i)}.npz") for i in range(episodes)],
+        plot_run([load_trace(folder.out, i) for i in range(episodes)],
                  folder.out / "paths.png")
     print(_summary_line(results))
     return 0
