@@ -535,7 +535,7 @@ def plots(numbers: dict, folder: Path) -> list[Path]:
 
     fig, axes = plt.subplots(1, len(groups), figsize=(max(4.0, 3.5 * len(groups)), 3.6), squeeze=False)
     for ax, group in zip(axes[0], groups):
-        data = [by[(group, label)]["times_to_goal"] if (group, label) in by else [] for label in labels]
+        data = [by[(group, label)].get("times_to_goal", []) if (group, label) in by else [] for label in labels]
         ax.boxplot([d if d else [np.nan] for d in data], showfliers=True)
         ax.set_xticks(range(1, len(labels) + 1), labels, rotation=60, fontsize=7)
         ax.set_title(group, fontsize=9)
