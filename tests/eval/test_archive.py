@@ -118,6 +118,19 @@ def test_a_cell_missing_from_the_copy_is_added(source, tmp_path):
     assert _files(dest) == files
 
 
+def test_a_cell_without_a_finished_episode_yet_is_archived_and_tabled(source, tmp_path):
+    partial, dest = tmp_path / "partial", tmp_path / "copy"
+    shutil.copytree(source, partial)
+    (partial / CELLS[1] / "results.json").unlink()  # as a bench killed before this cell's first episode
+    shutil.rmtree(partial / CELLS[1] / "episodes")
+    shutil.rmtree(partial / CELLS[1] / "traces")
+    (partial / "tables" / "older.md").write_text("a table of an earlier sweep run into this folder\n")
+    assert archive(source=str(partial), out=str(dest)) == 0
+    assert (dest / "tables" / "older.md").read_text() == (partial / "tables" / "older.md").read_text()
+    assert [r["episodes"] for r in _rows(dest)] == [2, 0]
+    assert sorted(p.name for p in (dest / CELLS[1]).iterdir()) == ["run.json"]
+
+
 def test_a_different_run_json_is_refused_naming_the_cell_and_field_before_anything_is_written(source, tmp_path):
     dest = tmp_path / "copy"
     archive(source=str(source), out=str(dest))

@@ -2,9 +2,10 @@
 
     crowdfm archive --source runs/record --out bench/record
 
-copies, from a `crowdfm bench` folder, bench.json and each cell's run.json and episodes/*.json, rebuilds each
-cell's results.json and then the tables (tables.md, tables/, plots/) from what the copy holds; from a `crowdfm
-run` folder, the one cell. The traces (~2 MB an episode) stay behind: each cell's traces/archived.json lists the
+copies, from a `crowdfm bench` folder, bench.json, tables/ and plots/ (those of earlier sweeps run into the same
+folder too) and each cell's run.json and episodes/*.json, then rebuilds each cell's results.json and the recorded
+sweep's tables (tables.md, tables/NAME.*, plots/NAME_*) from what the copy holds; from a `crowdfm run` folder, the
+one cell. The traces (~2 MB an episode) stay behind: each cell's traces/archived.json lists the
 episodes whose traces were left out, with the SHA-256 of the trace and of the results file
 (crowdfm.eval.runner.ARCHIVED). The copy is an ordinary folder to resume: `crowdfm bench --out COPY` or
 `crowdfm run --out CELL` count its archived episodes as done, run only the missing ones, and its tables come out
@@ -98,13 +99,17 @@ def plan_cell(source: Path, dest: Path) -> CellCopy:
     return CellCopy(source, dest, entries, copy, header or old_header, max(n_source, n_dest), trace_bytes)
 
 
+def _copy(path: Path, to: Path) -> None:
+    atomic_write(to, lambda tmp: shutil.copyfile(path, tmp))
+
+
 def write_cell(cell: CellCopy) -> None:
     """Write the checked copy of one run folder: run.json, the new results files, the list of archived traces
     and results.json rebuilt from every episode the copy holds."""
     if not (cell.dest / "run.json").exists():
-        atomic_write(cell.dest / "run.json", lambda tmp: shutil.copyfile(cell.source / "run.json", tmp))
+        _copy(cell.source / "run.json", cell.dest / "run.json")
     for name in cell.copy:
-        atomic_write(cell.dest / "episodes" / name, lambda tmp: shutil.copyfile(cell.source / "episodes" / name, tmp))
+        _copy(cell.source / "episodes" / name, cell.dest / "episodes" / name)
     if cell.entries:
         write_json_atomic(cell.dest / "traces" / ARCHIVED, {
             "about": "episodes whose traces `crowdfm archive` left out: they count as done (crowdfm.eval.archive)",
@@ -160,6 +165,9 @@ def archive(*, source: str, out: str) -> int:
         from crowdfm.eval.bench import write_tables
 
         write_json_atomic(dest / "bench.json", record)
+        for path in sorted([*src.glob("tables/*"), *src.glob("plots/*")]):  # then the recorded sweep's, rebuilt
+            if path.is_file() and not path.name.startswith("."):
+                _copy(path, dest / path.relative_to(src))
         write_tables(dest, tables, record["command"], record["machine"])
     added = sum(len(c.copy) for c in copies)
     held = sum(len(c.entries) for c in copies)
