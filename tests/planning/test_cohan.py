@@ -12,9 +12,11 @@ from crowdfm.observation import Observation
 from crowdfm.planning.base import available_planners, make_planner
 from crowdfm.planning.baselines import teb_edges as te
 from crowdfm.planning.baselines.cohan import (
-    Band, CoHANConfig, CoHANPlanner, Mode, ModeMachine, Scene, TEBOptimizer, auto_resize, straight_band,
+    Band, CoHANConfig, CoHANPlanner, Mode, ModeMachine, Scene, TEBOptimizer, auto_resize, band_from_path, polyline,
+    straight_band, via_points_along,
 )
 from crowdfm.planning.controller import Controller
+from crowdfm.sim.global_path import GlobalPlanner, GlobalPlannerConfig
 from crowdfm.sim.robot import Robot
 from crowdfm.trajectory import DEFAULT_BASIS
 
@@ -348,15 +350,142 @@ def test_head_on_human_bands_pass_on_opposite_sides():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="under-converged plans, not the joint optimum: with the same edges and weights "
-                   "the closed loop keeps 0.66 m with 16 LM iterations per outer iteration and 0.82 m with 32, but the "
-                   "lab's 4 x 8 from straight bands leave each cycle at ~1.7x the converged cost (the robot band's "
-                   "early swerve, from the relative-velocity edges, about half the optimum's), and comes to 0.57 m; "
-                   "g2o's exact step rule (lambda factor capped at 2/3, +1e-3 on the predicted decrease) gives "
-                   "0.55 m, the cap alone 0.61 m, hateb's one-pass autoResize 0.43 m")
 def test_closed_loop_head_on_constant_velocity_human_kept_at_0_6_m():
+    """A head-on walker who never yields, 4 x 8 LM iterations a cycle (the lab's). The global plan stays straight
+    (a moving human is in neither agent layer); what keeps the distance is TEB's initialisation along it, a pose
+    every 0.4 m (teb_init_skip_dist) split by the resizing: bands initialised a pose every dt_ref * max_vel_x
+    (`initial_path="straight"`) come to 0.56 m, under-converged (0.66 m with 16 iterations, 0.82 m with 32)."""
     to_goal, to_ped, lateral = drive([[6.0, 0.05, -0.8, 0.0]], steps=50)
     assert to_ped >= 0.6, to_ped
+    assert to_goal < 5.0 and np.abs(lateral).max() > 0.3  # it made progress, passing on one side
+
+
+# --- the global plan and the bands along it ----------------------------------------------------------------------
+
+
+def test_band_from_path_is_tebs_init_trajectory_to_goal():
+    """TEB's initTrajectoryToGoal(plan) with teb_init_skip_dist: a pose at the first plan point >= skip from the last
+    one taken, headings along the plan's next segment, each time step max(distance / v, turn / w); poses midway
+    to the goal while fewer than min_samples."""
+    path = np.array([[0.0, 0.0], [0.13, 0.0], [0.26, 0.0], [0.39, 0.0], [0.52, 0.0], [0.52, 0.13], [0.52, 0.26],
+                     [0.52, 0.39], [0.52, 0.52], [0.52, 0.60]])
+    band = band_from_path(path, 0.3, 1.5, v_max=0.7, w_max=1.2, min_samples=3, skip=0.4)
+    # taken: index 4 (0.52 from the start), 8 (0.52 from index 4); then the goal
+    np.testing.assert_allclose(band.poses, [[0, 0, 0.3], [0.52, 0, np.pi / 2], [0.52, 0.52, np.pi / 2],
+                                            [0.52, 0.60, 1.5]], atol=1e-12)
+    np.testing.assert_allclose(band.dts, [max(0.52 / 0.7, (np.pi / 2 - 0.3) / 1.2), 0.52 / 0.7,
+                                          max(0.08 / 0.7, (np.pi / 2 - 1.5) / 1.2)], rtol=1e-12)
+    short = band_from_path(np.array([[0.0, 0.0], [0.1, 0.0]]), 0.0, 0.4, 0.7, 1.2, min_samples=4, skip=0.4)
+    np.testing.assert_allclose(short.poses, [[0, 0, 0], [0.05, 0, 0.2], [0.075, 0, 0.3], [0.1, 0, 0.4]], atol=1e-12)
+    every = band_from_path(path, 0.0, 0.0, 0.7, 1.2, skip=0.0)  # no skipping: every plan point
+    np.testing.assert_allclose(every.poses[:, :2], path)
+    # via-points: each plan point >= 0.2 m from the last one taken (TEB's updateViaPointsContainer)
+    np.testing.assert_allclose(via_points_along(path, 0.2), path[[2, 4, 6, 8]])
+
+
+def _brute_force_path_cost(points, still, subgoal, cfg):
+    """The path costmap written plainly (cell by cell: occupied cells hold a point, in the grid or beyond it, a
+    cell is lethal within
+    inscribed_radius of an occupied cell's centre or within stopped_agent_radius of a still human, inflated cells
+    cost 1 + inflated_cost x (1 - (d - inscribed) / (inflation - inscribed)) per metre) and a heapq Dijkstra
+    over it, 8-connected without corner cutting, edge = length x mean cell cost, between the cells of the robot
+    and the subgoal (inf: none)."""
+    import heapq
+    res, m = cfg.costmap_resolution, cfg.costmap_margin
+    lo = np.minimum(0.0, subgoal) - m
+    nx, ny = (int(v) for v in np.ceil((np.maximum(0.0, subgoal) + m - lo) / res))
+    occupied = {tuple(int(v) for v in np.floor((p - lo) / res)) for p in points}  # in the grid or beyond it
+    free, cost = np.ones((nx, ny), bool), np.ones((nx, ny))
+    for ix in range(nx):
+        for iy in range(ny):
+            centre = lo + (np.array([ix, iy]) + 0.5) * res
+            d = min((np.hypot(ix - a, iy - b) * res for a, b in occupied), default=np.inf)
+            if d <= cfg.inscribed_radius or any(np.hypot(*(centre - h)) <= cfg.stopped_agent_radius for h in still):
+                free[ix, iy] = False
+            span = cfg.inflation_radius - cfg.inscribed_radius
+            cost[ix, iy] = 1.0 + cfg.inflated_cost * min(max(1.0 - (d - cfg.inscribed_radius) / span, 0.0), 1.0)
+    start, goal = (tuple(int(v) for v in np.floor((q - lo) / res)) for q in (np.zeros(2), subgoal))
+    if not (free[start] and free[goal]):
+        return None  # the planner snaps such ends to the nearest free cell: not compared
+    best, heap = {start: 0.0}, [(0.0, start)]
+    while heap:
+        d, (x, y) = heapq.heappop(heap)
+        if (x, y) == goal:
+            return d
+        if d > best[(x, y)]:
+            continue
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                u, v = x + dx, y + dy
+                if (dx, dy) == (0, 0) or not (0 <= u < nx and 0 <= v < ny) or not free[u, v]:
+                    continue
+                if dx and dy and not (free[x + dx, y] and free[x, y + dy]):
+                    continue
+                nd = d + np.hypot(dx, dy) * res * (cost[x, y] + cost[u, v]) / 2
+                if nd < best.get((u, v), np.inf):
+                    best[(u, v)] = nd
+                    heapq.heappush(heap, (nd, (u, v)))
+    return np.inf
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=25, deadline=None)
+def test_path_costmap_and_its_search_match_a_brute_force_reference(seed):
+    """Small grids (a 1.6 m subgoal, 0.5 m margin, 0.1 m cells) with a random wall of LiDAR points across the way
+    (often with a gap) and a still human: the least path cost on `path_costmap` (GlobalPlanner's Dijkstra) is the
+    brute-force one, and `global_plan` returns a path from the robot to the subgoal that enters no lethal cell
+    (the straight segment where the subgoal is walled off)."""
+    rng = np.random.default_rng(seed)
+    cfg = CoHANConfig(costmap_margin=0.5)
+    planner = CoHANPlanner(cfg)
+    subgoal = np.array([1.6, rng.uniform(-0.4, 0.4)])
+    ys = np.arange(-0.6, 0.61, 0.05) + rng.uniform(0.01, 0.04)  # off the cell boundaries (a tie could go either way)
+    gap = rng.uniform(-0.6, 0.6)
+    wall = np.stack([np.full_like(ys, rng.uniform(0.6, 1.0)), ys], 1)
+    wall = wall[np.abs(ys - gap) > rng.uniform(0.0, 0.7)]  # (P, 2)
+    still = rng.uniform([0.3, -0.5], [1.4, 0.5], (int(rng.integers(0, 2)), 2))
+    obs = make_obs(points=wall, peds=[[*h, 0.0, 0.0] for h in still], subgoal=subgoal).sanitized()
+    points, marked = planner.costmap_obstacles(obs)  # the wall less the human's returns, the human
+    assert len(marked) == len(still) and len(points) == (np.hypot(*(wall[:, None] - still[None]).transpose(2, 0, 1))
+                                                          > cfg.agent_radius + 0.1 + 1e-6).all(1).sum()
+    grid = planner.path_costmap(points, marked, subgoal)
+    search = GlobalPlanner(grid, GlobalPlannerConfig(margin=cfg.inflation_radius - cfg.inscribed_radius,
+                                                     margin_cost=cfg.inflated_cost))
+    reference = _brute_force_path_cost(points, marked, subgoal, cfg)
+    if reference is not None:
+        assert search.cost(np.zeros(2), subgoal) == pytest.approx(reference, rel=1e-9, abs=1e-12)
+    path = planner.global_plan(obs, subgoal)
+    np.testing.assert_allclose(path[[0, -1]], [[0.0, 0.0], subgoal], atol=1e-6)
+    if reference is not None and np.isfinite(reference):
+        dense = np.concatenate([np.linspace(a, b, 10) for a, b in zip(path[:-1], path[1:])])
+        # clear of the lethal radii to within a cell (cell-centre distances; GlobalPlanner pulls the string between
+        # cell centres, then puts the real ends in)
+        res = cfg.costmap_resolution
+        for obstacles, radius in ((points, cfg.inscribed_radius), (marked, cfg.stopped_agent_radius)):
+            if len(obstacles):
+                assert np.hypot(*(dense[:, None] - obstacles[None]).transpose(2, 0, 1)).min() > radius - res
+        # string-pulled, so no longer than the grid path (whose ends are the cell centres: up to half a diagonal off)
+        assert np.hypot(*np.diff(path, axis=0).T).sum() <= reference + np.sqrt(2) * cfg.costmap_resolution
+    elif reference is not None:
+        np.testing.assert_allclose(path, polyline(np.zeros(2), subgoal, cfg.costmap_resolution))
+
+
+def test_global_plan_marks_only_non_moving_humans_and_goes_round_walls():
+    planner = CoHANPlanner()
+    goal = np.array([3.0, 0.0])
+    walker = make_obs(peds=[[1.5, 0.0, -0.8, 0.0]], points=[[1.5 + 0.3 * np.cos(a), 0.3 * np.sin(a)]
+                                                            for a in np.linspace(0, 2 * np.pi, 12)])
+    np.testing.assert_allclose(planner.global_plan(walker.sanitized(), goal)[:, 1], 0.0, atol=1e-12)  # not marked
+    standing = make_obs(peds=[[1.5, 0.0, 0.0, 0.0]])
+    path = planner.global_plan(standing.sanitized(), goal)
+    assert np.hypot(*(path - [1.5, 0.0]).T).min() > CoHANConfig().stopped_agent_radius  # round the marked disk
+    ys = np.arange(-1.5, 0.51, 0.05)  # a wall across the way, open above y = 0.5
+    wall = make_obs(points=np.stack([np.full_like(ys, 1.5), ys], 1))
+    path = planner.global_plan(wall.sanitized(), goal)
+    assert path[:, 1].max() > 0.5 + CoHANConfig().inscribed_radius - 0.1  # through the opening
+    plan = planner.plan(wall)
+    np.testing.assert_allclose(plan.info["global_plan"], path)
+    assert plan.info["band"][:, 1].max() > 0.5  # the band initialised along the plan, not through the wall
 
 
 # --- modes --------------------------------------------------------------------------------------------------------
@@ -446,7 +575,9 @@ def test_odd_observations_give_finite_commands_within_limits():
 
 @pytest.mark.parametrize("field, value", [("max_vel_x", 0.0), ("acc_lim_x", float("nan")), ("inner_iterations", 0),
                                           ("weight_obstacle", -1.0), ("dt_hysteresis", 0.2), ("solver", "ipopt"),
-                                          ("num_agents", 9), ("fov", 200.0), ("backend", "fortran")])
+                                          ("num_agents", 9), ("fov", 200.0), ("backend", "fortran"),
+                                          ("initial_path", "spline"), ("inflation_radius", 0.3),
+                                          ("teb_init_skip_dist", -0.1)])
 def test_bad_config_names_the_field_and_value(field, value):
     with pytest.raises(ConfigError, match=f"CoHANConfig.{field}.*{value}"):
         CoHANConfig(**{field: value})

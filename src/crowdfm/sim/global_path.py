@@ -103,11 +103,41 @@ class OccupancyGrid:
             cells = np.floor((p1 + frac[:, None] * (p2 - p1) - [xmin, ymin]) / resolution).astype(np.int64)
             inside = np.all((cells >= 0) & (cells < shape), axis=1)
             wall_cells[cells[inside, 0], cells[inside, 1]] = True
+        return cls._from_wall_cells(wall_cells, (xmin, ymin), resolution, inflation)
+
+    @classmethod
+    def from_points(cls, points, bounds, resolution: float = 0.1, inflation: float = 0.3) -> "OccupancyGrid":
+        """The cells of `bounds` (xmin, ymin, xmax, ymax) holding any of `points` (P, 2) are walls (points
+        outside the bounds are dropped): a scan's returns as a map (planner "cohan"'s local costmap)."""
+        if not (np.isfinite(resolution) and resolution > 0):
+            raise ConfigError(f"resolution must be a positive number of metres, got {resolution!r}")
+        if not (np.isfinite(inflation) and inflation >= 0):
+            raise ConfigError(f"inflation must be a finite number >= 0, got {inflation!r}")
+        xmin, ymin, xmax, ymax = (float(b) for b in np.asarray(bounds, dtype=np.float64).reshape(4))
+        if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmax > xmin and ymax > ymin):
+            raise ScenarioError(f"bounds must be finite (xmin, ymin, xmax, ymax) with max > min, got {bounds!r}")
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        check_finite("points", points)
+        size = np.ceil(np.array([xmax - xmin, ymax - ymin]) / resolution)
+        if not size.prod() <= MAX_GRID_CELLS:
+            raise ScenarioError(f"occupancy grid of {size[0]:.3g} x {size[1]:.3g} cells is over the limit of "
+                                f"{MAX_GRID_CELLS} cells")
+        shape = (int(size[0]), int(size[1]))
+        cells = np.floor((points - [xmin, ymin]) / resolution).astype(np.int64)  # (P, 2)
+        inside = np.all((cells >= 0) & (cells < shape), axis=1)
+        wall_cells = np.zeros(shape, dtype=bool)
+        wall_cells[cells[inside, 0], cells[inside, 1]] = True
+        return cls._from_wall_cells(wall_cells, (xmin, ymin), resolution, inflation)
+
+    @classmethod
+    def _from_wall_cells(cls, wall_cells: np.ndarray, origin, resolution: float, inflation: float) -> "OccupancyGrid":
+        """The grid of the wall cells (nx, ny) bool: each cell's distance to the nearest wall cell's centre."""
         if wall_cells.any():
             distance = ndimage.distance_transform_edt(~wall_cells, sampling=resolution)
         else:
-            distance = np.full(shape, np.inf)
-        return cls(distance=distance, origin=(xmin, ymin), resolution=float(resolution), inflation=float(inflation))
+            distance = np.full(wall_cells.shape, np.inf)
+        return cls(distance=distance, origin=(float(origin[0]), float(origin[1])), resolution=float(resolution),
+                   inflation=float(inflation))
 
     @property
     def shape(self) -> tuple[int, int]:

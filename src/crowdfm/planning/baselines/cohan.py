@@ -21,11 +21,17 @@ The optimisation (`teb_edges.py` for the edges):
   Levenberg-Marquardt (`teb_edges.levenberg_marquardt`: the normal equations are banded once the bands'
   variables interleave by index, and solved by a banded Cholesky) or 8 evaluations of
   `scipy.optimize.least_squares(method="trf")` (config `solver`).
-- re-initialised every cycle (their `disable_warm_start: True`): our observation has no global path beyond
-  the subgoal, so the initial band is the straight line from the robot to the subgoal (poses every
-  dt_ref * max_vel_x, heading along the line, time steps at the speed limit, as TEB's initTrajectoryToGoal),
-  and the via-points lie on that line. A subgoal around a corner makes this line cut it (the obstacle edges
-  then bend the band); TEB's global path would not.
+- re-initialised every cycle (their `disable_warm_start: True`) along the global plan (config `initial_path`,
+  default "global"): move_base's global planner runs on their global costmap (static map, inflation 0.4 m,
+  the agent layers); our observation has neither map nor path, so `CoHANPlanner.global_plan` plans, each cycle,
+  from the robot to the subgoal on a small grid costmap of the LiDAR points less the tracked humans' returns,
+  with the non-moving visible humans marked as the StaticAgentLayer marks a stopped one (a moving human is in
+  neither agent layer, so a head-on walker leaves the plan straight). The band is TEB's
+  initTrajectoryToGoal(plan) with hateb's teb_init_skip_dist 0.4 m (a pose every 0.4 m along the plan, split
+  by the first resize), the via-points are the plan's points every 0.2 m (updateViaPointsContainer), the
+  humans' bands the same along their straight predictions. `initial_path="straight"` keeps the version before:
+  the straight line to the subgoal, poses every dt_ref * max_vel_x; from it a head-on walker who never yields
+  came to 0.56 m (each cycle under-converged after 4 x 8 iterations), from the plan's coarser poses to 0.82 m.
 
 Differences from hateb's own code, found and measured but not changed (issue 19): hateb's `autoResize` is the
 one-pass TEB version (halve every step above dt_ref + hyst, merge below dt_ref - hyst), ours the newer TEB's loop
@@ -51,7 +57,9 @@ Modes (`ModeMachine`, CoHAN's behaviour tree `all_modes.xml` reduced to its cond
 - backoff: 20 cycles in a row stuck that way; the robot reverses up to 0.5 m (at most 3 s; standing still if
   `RobotSpec.v_reverse` is 0, as our default robot cannot reverse), then plans again.
 
-Left out: the costmap layers and costmap_converter (LiDAR points are point obstacles), the inflation edge,
+Left out: the local costmap's layers and costmap_converter (LiDAR points are the band's point obstacles; the
+global plan's grid stands in for the global costmap), a STATIC human's Gaussian costs in that grid (a human
+still since first seen: without track ids every still human is marked as a STOPPED one), the inflation edge,
 invisible humans at map occlusions (needs the map), the passthrough mode at doors and pillars (map-specific),
 the Bayesian/map-specific goal prediction (`goals_adream.yaml` is the LAAS map), static-human visibility, the
 human bands' dynamic-obstacle edges, homotopy-class planning (not enabled in their configuration) and TEB's
@@ -64,7 +72,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from enum import Enum
 from functools import cached_property
 
@@ -72,14 +80,16 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
-from crowdfm.errors import ConfigError
+from crowdfm.errors import ConfigError, ScenarioError
 from crowdfm.observation import Observation
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.baselines import teb_edges as te
 from crowdfm.planning.baselines.common import velocity_plan
 from crowdfm.robot import RobotSpec
+from crowdfm.sim.global_path import GlobalPlanner, GlobalPlannerConfig, OccupancyGrid
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
+INITIAL_PATHS = ("global", "straight")
 PARAMS = "hateb_local_planner_params.yaml (cohan_stage_navigation, loaded by pedsim_cohan's cohan_move_base.launch)"
 
 
@@ -155,6 +165,34 @@ class CoHANConfig:
     """(PARAMS penalty_epsilon)"""
     viapoint_separation: float = 0.2
     """m (PARAMS global_plan_viapoint_sep)"""
+    initial_path: str = "global"
+    """what the bands are initialised along, every cycle (PARAMS disable_warm_start: True): "global" (CoHAN's):
+    the robot's band along a path planned each cycle on a local grid costmap (`global_plan`: move_base's
+    global planner on their global costmap), poses every `teb_init_skip_dist` as TEB's
+    initTrajectoryToGoal(plan), via-points on the path; the humans' bands the same way along their straight
+    predictions; "straight" (before this option): the straight line to the subgoal, poses every
+    dt_ref * max_vel_x, via-points on the line"""
+    teb_init_skip_dist: float = 0.4
+    """m between the poses of a band initialised along a path (hateb's teb_init_skip_dist default; not in
+    PARAMS)"""
+    costmap_resolution: float = 0.1
+    """m, cell of the local grid costmap the path is planned on (ours; their global costmap takes the map's
+    resolution)"""
+    costmap_margin: float = 2.0
+    """m the grid costmap extends beyond the robot and the subgoal (ours; their global costmap is the whole map)"""
+    inscribed_radius: float = 0.335
+    """m: grid cells nearer a LiDAR point are lethal for the path (the inscribed radius 0.325 of the global
+    costmap's footprint polygon + footprint_padding 0.01, global_costmap_params.yaml)"""
+    inflation_radius: float = 0.4
+    """m: cells nearer a LiDAR point than this (and beyond `inscribed_radius`) are inflated
+    (global_costmap_params.yaml inflater.inflation_radius)"""
+    inflated_cost: float = 4.04
+    """extra cost of moving through an inflated cell, per metre (1 = double): global_planner's defaults
+    (neutral_cost 50, cost_factor 3, lethal_cost 253) price a cell 50 + 3 cost, capped at 252, and the
+    inflation's cost within 0.4 m is >= 131, so an inflated cell costs 252 / 50 = 5.04 times a free one"""
+    stopped_agent_radius: float = 0.31
+    """m: a non-moving visible human is a lethal disk of this radius in the path's costmap (StaticAgentLayer's
+    STOPPED state, global_costmap_params.yaml human_layer_static.agent_radius); moving humans are not marked"""
     obstacles_per_pose: int = 3
     """nearest LiDAR points per pose that get an obstacle edge (ours: TEB associates costmap obstacles)"""
     solver: str = "lm"
@@ -226,7 +264,8 @@ class CoHANConfig:
                 "inner_iterations": 1, "obstacles_per_pose": 0, "blocked_cycles": 1}
         nonneg = {"max_vel_x_backwards", "max_agent_vel_x_backwards", "min_obstacle_dist", "min_agent_robot_dist",
                   "min_agent_agent_dist", "penalty_epsilon", "behind_distance", "moving_speed", "xy_goal_tolerance",
-                  "backoff_distance", "backoff_speed"}
+                  "backoff_distance", "backoff_speed", "teb_init_skip_dist", "costmap_margin", "inflated_cost",
+                  "stopped_agent_radius"}
         for f in fields(self):
             name, value = f.name, getattr(self, f.name)
             if name == "robot":
@@ -234,6 +273,10 @@ class CoHANConfig:
             if name == "solver":
                 if value not in ("lm", "trf"):
                     raise ConfigError(f"CoHANConfig.solver must be 'lm' or 'trf', got {value!r}")
+                continue
+            if name == "initial_path":
+                if value not in INITIAL_PATHS:
+                    raise ConfigError(f"CoHANConfig.initial_path must be one of {INITIAL_PATHS}, got {value!r}")
                 continue
             if name == "backend":
                 if value not in te.BACKENDS:
@@ -253,6 +296,9 @@ class CoHANConfig:
             raise ConfigError(f"CoHANConfig.dt_hysteresis must be below dt_ref={self.dt_ref}, got {self.dt_hysteresis!r}")
         if self.min_dt >= self.dt_ref - self.dt_hysteresis:
             raise ConfigError(f"CoHANConfig.min_dt must be below dt_ref - dt_hysteresis, got {self.min_dt!r}")
+        if not self.inflation_radius > self.inscribed_radius:
+            raise ConfigError(f"CoHANConfig.inflation_radius must exceed inscribed_radius={self.inscribed_radius}, "
+                              f"got {self.inflation_radius!r}")
         if not self.fov < 180.0:
             raise ConfigError(f"CoHANConfig.fov must be below 180 degrees, got {self.fov!r}")
         if self.num_agents > self.num_humans:
@@ -291,6 +337,75 @@ def straight_band(start: np.ndarray, goal: np.ndarray, spacing: float, v_max: fl
     turn = np.abs(te.wrap(np.diff(poses[:, 2])))
     dts = np.maximum(np.maximum(seg / v_max, turn / w_max), 1e-3)
     return Band(poses, dts)
+
+
+def _delta_t(a: np.ndarray, b: np.ndarray, v_max: float, w_max: float) -> float:
+    """TEB's estimateDeltaT: the time from pose a to pose b (x, y, theta) at the speed and turn-rate limits."""
+    return max(math.hypot(b[0] - a[0], b[1] - a[1]) / v_max, abs(float(te.wrap(b[2] - a[2]))) / w_max)
+
+
+def band_from_path(path: np.ndarray, start_theta: float, goal_theta: float, v_max: float, w_max: float,
+                   min_samples: int = 3, skip: float = 0.4) -> Band:
+    """TEB's initTrajectoryToGoal(plan) (hateb's, with teb_init_skip_dist): the start pose (path[0],
+    start_theta); then each inner point of `path` (L, 2) at least `skip` m from the last one taken, heading along
+    the path's next segment; poses midway to the goal while fewer than min_samples - 1; the goal (path[-1],
+    goal_theta). Each time step is `_delta_t` from the pose before (at least 1 ms)."""
+    path = np.asarray(path, np.float64)
+    poses = [np.array([path[0, 0], path[0, 1], start_theta])]
+    last = path[0]
+    for i in range(1, len(path) - 1):
+        if skip > 0 and math.hypot(*(path[i] - last)) < skip:
+            continue
+        last = path[i]
+        d = path[i + 1] - path[i]
+        poses.append(np.array([path[i, 0], path[i, 1], math.atan2(d[1], d[0])]))
+    goal = np.array([path[-1, 0], path[-1, 1], goal_theta])
+    while len(poses) < min_samples - 1:  # PoseSE2::average of the last pose and the goal
+        a = poses[-1]
+        poses.append(np.array([(a[0] + goal[0]) / 2, (a[1] + goal[1]) / 2,
+                               math.atan2(math.sin(a[2]) + math.sin(goal[2]), math.cos(a[2]) + math.cos(goal[2]))]))
+    poses.append(goal)
+    dts = [max(_delta_t(a, b, v_max, w_max), 1e-3) for a, b in zip(poses[:-1], poses[1:])]
+    return Band(np.array(poses), np.array(dts))
+
+
+def via_points_along(path: np.ndarray, separation: float) -> np.ndarray:
+    """TEB's updateViaPointsContainer: the points of `path` (L, 2) after the first, each taken when at least
+    `separation` m from the last one taken (the first: path[0]). Returns (V, 2)."""
+    path = np.asarray(path, np.float64)
+    out, last = [], path[0]
+    for p in path[1:]:
+        if math.hypot(*(p - last)) >= separation:
+            out.append(p)
+            last = p
+    return np.array(out).reshape(-1, 2)
+
+
+def straight_via_points(start: np.ndarray, goal: np.ndarray, separation: float) -> np.ndarray:
+    """Via-points every `separation` m along the straight line from start (2,) to goal (2,), the goal excluded
+    unless a whole multiple away: (V, 2) (initial_path "straight")."""
+    start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+    length = float(np.hypot(*(goal - start)))
+    k = int(length // separation)
+    if k < 1:
+        return np.zeros((0, 2))
+    return start + np.outer(np.arange(1, k + 1) * separation / length, goal - start)
+
+
+def polyline(start: np.ndarray, goal: np.ndarray, spacing: float) -> np.ndarray:
+    """The straight segment from start (2,) to goal (2,) as points about `spacing` apart, both ends included: (L, 2)."""
+    start, goal = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+    n = max(int(math.ceil(math.hypot(*(goal - start)) / spacing)), 1)
+    return start + np.linspace(0.0, 1.0, n + 1)[:, None] * (goal - start)
+
+
+def _segment_clear(a: np.ndarray, b: np.ndarray, points: np.ndarray, radius: float) -> bool:
+    """Whether every point (P, 2) is farther than `radius` from the segment a-b (2,)."""
+    if not len(points):
+        return True
+    d = b - a
+    t = np.clip((points - a) @ d / max(float(d @ d), 1e-300), 0.0, 1.0)  # (P,)
+    return bool(np.all(((points - a - t[:, None] * d) ** 2).sum(1) > radius * radius))
 
 
 def auto_resize(band: Band, dt_ref: float, hysteresis: float, min_samples: int, max_samples: int) -> Band:
@@ -410,6 +525,8 @@ class Scene:
     dynamic: np.ndarray
     v0: float = 0.0
     omega0: float = 0.0
+    via_points: tuple[np.ndarray, ...] | None = None
+    """(V, 2) via-points per band (robot first); None: along the straight line between each band's ends"""
 
     @cached_property
     def tree(self) -> cKDTree:
@@ -483,13 +600,12 @@ class TEBOptimizer:
             start_v, start_w = (scene.v0, scene.omega0) if robot else (nominal, 0.0)
             add("acceleration_start", np.concatenate([P([0]), P([1]), D([0])], 1), w_acc, v0=start_v, w0=start_w,
                 acc_max=acc, alpha_max=alpha)
-            # via-points every viapoint_separation m along the initial straight path, each on its nearest inner pose
+            # via-points (the scene's, else along the straight line between the band's fixed ends), each on its
+            # nearest inner pose
             inner = np.arange(1, n - 1)
-            start, goal = band.poses[0, :2], band.poses[-1, :2]  # fixed: the initial straight path's ends
-            length = float(np.hypot(*(goal - start)))
-            k = int(length // cfg.viapoint_separation)
-            if k >= 1 and len(inner):
-                via = start + np.outer(np.arange(1, k + 1) * cfg.viapoint_separation / length, goal - start)  # (V, 2)
+            via = (scene.via_points[b] if scene.via_points is not None else
+                   straight_via_points(band.poses[0, :2], band.poses[-1, :2], cfg.viapoint_separation))  # (V, 2)
+            if len(via) and len(inner):
                 near = inner[np.argmin(((band.poses[inner, None, :2] - via[None]) ** 2).sum(-1), axis=0)]
                 add("via_point", P(near), [cfg.weight_viapoint if robot else cfg.weight_agent_viapoint], points=via)
             # static obstacles: the k nearest LiDAR points of each inner pose (the scene's KD-tree, built once a cycle)
@@ -651,6 +767,91 @@ class CoHANPlanner:
         goals = np.tile(self._behind_goal(mode), (len(agents), 1))
         return Scene(points, agents, goals, dynamic, float(obs.velocity[0]), self._omega)
 
+    def global_plan(self, obs: Observation, subgoal: np.ndarray) -> np.ndarray:
+        """CoHAN's global plan, planned afresh each cycle (move_base's global_planner at 5 Hz on their global
+        costmap: the static map, its inflation, the agent layers): (L, 2) from the robot (ego origin) to
+        `subgoal` (2,) on `path_costmap`, searched by `crowdfm.sim.global_path.GlobalPlanner` (8-connected
+        Dijkstra, string-pulled, resampled at the grid's resolution; global_planner's own is Dijkstra on a
+        quadratic potential with a gradient path). The straight segment, without a search, when no LiDAR point is
+        within inflation_radius of it and no marked human's disk crosses it (the shortest path then), or when no
+        path reaches the subgoal on the grid. obs sanitized."""
+        cfg = self.config
+        points, still = self.costmap_obstacles(obs)
+        origin = np.zeros(2)
+        if _segment_clear(origin, subgoal, points, cfg.inflation_radius) and _segment_clear(
+                origin, subgoal, still, cfg.stopped_agent_radius):
+            return polyline(origin, subgoal, cfg.costmap_resolution)
+        grid = self.path_costmap(points, still, subgoal)
+        try:
+            planner = GlobalPlanner(grid, GlobalPlannerConfig(margin=cfg.inflation_radius - cfg.inscribed_radius,
+                                                              margin_cost=cfg.inflated_cost, cache_size=1))
+            return planner.plan(origin, subgoal)
+        except ScenarioError:  # no free cell, or the subgoal walled off
+            return polyline(origin, subgoal, cfg.costmap_resolution)
+
+    def costmap_obstacles(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """What the path's costmap holds (obs sanitized): the LiDAR points (S, 2), the static map's stand-in (our
+        observation has no map), less the returns of every tracked human (the map holds none), and the centres
+        (K, 2) of the non-moving visible humans among the num_humans nearest (the agent layers mark no moving
+        human)."""
+        cfg = self.config
+        peds = obs.peds[obs.peds_mask].astype(np.float64)  # (M, 4)
+        points = obs.points[obs.points_mask].astype(np.float64)  # (S, 2)
+        if len(peds) and len(points):
+            d = np.hypot(*(points[:, None, :] - peds[None, :, :2]).transpose(2, 0, 1))  # (S, M)
+            points = points[(d > cfg.agent_radius + 0.1).all(1)]
+        near = peds[np.argsort(np.hypot(peds[:, 0], peds[:, 1]), kind="stable")][: cfg.num_humans]
+        still = near[(np.hypot(near[:, 2], near[:, 3]) <= cfg.moving_speed) & (near[:, 0] > 0), :2]
+        return points, still
+
+    def path_costmap(self, points: np.ndarray, still: np.ndarray, subgoal: np.ndarray) -> OccupancyGrid:
+        """The grid (costmap_resolution) over the box of the robot (ego origin) and `subgoal` widened by
+        costmap_margin: the cells within inscribed_radius of a cell holding one of `points` (S, 2) (inside the box
+        or near it) are lethal,
+        those out to inflation_radius inflated (`GlobalPlanner`'s margin cost); the cells whose centre lies within
+        stopped_agent_radius of one of `still` (K, 2) lethal too, not inflated (the StaticAgentLayer's STOPPED
+        human; it comes after the inflation layer)."""
+        cfg = self.config
+        res = cfg.costmap_resolution
+        lo, hi = np.minimum(0.0, subgoal) - cfg.costmap_margin, np.maximum(0.0, subgoal) + cfg.costmap_margin
+        k = int(math.ceil(cfg.inflation_radius / res))  # cells beyond the box whose points still count
+        wide = OccupancyGrid.from_points(points, (*(lo - k * res), *(hi + k * res)), res, cfg.inscribed_radius)
+        nx, ny = (int(n) for n in np.ceil((hi - lo) / res))
+        grid = OccupancyGrid(wide.distance[k:k + nx, k:k + ny], (float(lo[0]), float(lo[1])), res, cfg.inscribed_radius)
+        if len(still) and cfg.stopped_agent_radius > 0:
+            cells = np.stack(np.meshgrid(*(np.arange(n) for n in grid.shape), indexing="ij"), -1)  # (nx, ny, 2)
+            d2 = ((grid.centre_of(cells)[:, :, None, :] - still[None, None]) ** 2).sum(-1)  # (nx, ny, K)
+            marked = (d2 <= cfg.stopped_agent_radius ** 2).any(-1)
+            grid = OccupancyGrid(np.where(marked, 0.0, grid.distance), grid.origin, grid.resolution, grid.inflation)
+        return grid
+
+    def initial_bands(self, obs: Observation, scene: Scene, subgoal: np.ndarray) -> tuple[list[Band], Scene, dict]:
+        """The robot's band (robot to subgoal) and the co-planned humans' (to their goals), as `initial_path`
+        says; the scene with their via-points; what to report (the global plan)."""
+        cfg = self.config
+        if cfg.initial_path == "straight":
+            bands = [straight_band([0.0, 0.0, 0.0], [*subgoal, math.atan2(subgoal[1], subgoal[0])],
+                                   cfg.dt_ref * cfg.max_vel_x, cfg.max_vel_x, cfg.max_vel_theta, cfg.min_samples,
+                                   cfg.max_samples)]
+            for agent, goal in zip(scene.agents, scene.agent_goals):
+                heading = math.atan2(goal[1] - agent[1], goal[0] - agent[0])
+                bands.append(straight_band([agent[0], agent[1], heading], [goal[0], goal[1], heading],
+                                           cfg.dt_ref * cfg.max_agent_vel_x, cfg.max_agent_vel_x,
+                                           cfg.max_agent_vel_theta, cfg.min_samples, cfg.max_samples))
+            return bands, scene, {}
+        path = self.global_plan(obs, subgoal)  # (L, 2)
+        end = path[-1] - path[-2]
+        bands = [band_from_path(path, 0.0, math.atan2(end[1], end[0]), cfg.max_vel_x, cfg.max_vel_theta,
+                                cfg.min_samples, cfg.teb_init_skip_dist)]
+        via = [via_points_along(path, cfg.viapoint_separation)]
+        for agent, goal in zip(scene.agents, scene.agent_goals):
+            heading = math.atan2(goal[1] - agent[1], goal[0] - agent[0])
+            prediction = polyline(agent[:2], goal, cfg.costmap_resolution)  # (CoHAN: the global planner's path)
+            bands.append(band_from_path(prediction, heading, heading, cfg.max_agent_vel_x, cfg.max_agent_vel_theta,
+                                        cfg.min_samples, cfg.teb_init_skip_dist))
+            via.append(via_points_along(prediction, cfg.viapoint_separation))
+        return bands, replace(scene, via_points=tuple(via)), {"global_plan": path}
+
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()
         cfg, robot = self.config, self.config.robot
@@ -676,15 +877,8 @@ class CoHANPlanner:
             path = np.stack([np.clip(v * times, -left, left), np.zeros_like(times)], 1)
             return velocity_plan(path, (v, w), self.basis, obs, robot, feasible=True,
                                   timings={"total": (time.perf_counter() - start) * 1e3}, info=info)
-        scene = self.scene(obs, mode)
-        spacing = cfg.dt_ref * cfg.max_vel_x
-        bands = [straight_band([0.0, 0.0, 0.0], [*subgoal, math.atan2(subgoal[1], subgoal[0])], spacing,
-                               cfg.max_vel_x, cfg.max_vel_theta, cfg.min_samples, cfg.max_samples)]
-        for agent, goal in zip(scene.agents, scene.agent_goals):
-            heading = math.atan2(goal[1] - agent[1], goal[0] - agent[0])
-            bands.append(straight_band([agent[0], agent[1], heading], [goal[0], goal[1], heading],
-                                       cfg.dt_ref * cfg.max_agent_vel_x, cfg.max_agent_vel_x, cfg.max_agent_vel_theta,
-                                       cfg.min_samples, cfg.max_samples))
+        bands, scene, reported = self.initial_bands(obs, self.scene(obs, mode), subgoal)
+        info.update(reported)
         try:
             with np.errstate(all="ignore"):
                 bands, solver = self.optimizer.optimize(bands, scene)
