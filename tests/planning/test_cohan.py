@@ -150,6 +150,40 @@ def test_backends_agree_on_the_joint_problem_and_its_optimum():
 
 @given(seed=st.integers(0, 2**31 - 1))
 @settings(max_examples=20, deadline=None)
+def test_normal_equation_kernel_skips_zero_rows_without_changing_a_bit(seed):
+    """`teb_kernels.accumulate_normal` (which skips all-zero Jacobian rows and edges) against the plain loop over
+    every component, bit for bit: Jacobians with zero rows and edges, and a non-finite residual."""
+    from crowdfm.planning.baselines import teb_kernels as tk
+    rng = np.random.default_rng(seed)
+    E, R, K, n = 12, 3, 5, 20
+    J = rng.normal(size=(E, R, K)) * (rng.random((E, R, 1)) < 0.5)  # rows zeroed at random
+    J[rng.random(E) < 0.3] = 0.0  # whole edges zero
+    r = rng.normal(size=E * R)
+    r[rng.integers(E * R)] = np.inf if rng.random() < 0.5 else 0.0
+    pk, pl = (a.astype(np.int64) for a in np.triu_indices(K))
+    hpos = rng.integers(0, 30, (E, len(pk)))
+    gpos = rng.integers(0, n, (E, K))
+    ab, g = np.zeros(31), np.zeros(n + 1)
+    tk.accumulate_normal(J, r, hpos, gpos, pk, pl, ab, g)
+    ab_ref, g_ref = np.zeros(31), np.zeros(n + 1)
+    with np.errstate(invalid="ignore"):
+        for e in range(E):
+            for p, (k, l) in enumerate(zip(pk, pl)):
+                s = 0.0
+                for c in range(R):
+                    s += J[e, c, k] * J[e, c, l]
+                ab_ref[hpos[e, p]] += s
+            for k in range(K):
+                s = 0.0
+                for c in range(R):
+                    s += r[e * R + c] * J[e, c, k]
+                g_ref[gpos[e, k]] += s
+    np.testing.assert_array_equal(ab, ab_ref)
+    np.testing.assert_array_equal(g, g_ref)
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=20, deadline=None)
 def test_segment_components_are_tebs_edges(seed):
     """Each component of the fused segment edge against TEB's formula written out plainly, one segment at a time:
     EdgeVelocity (speed |ds| / dT * sign of ds along th1, smoothed; turn rate), the nominal speed, EdgeTimeOptimal,

@@ -17,6 +17,7 @@ signed value is used: the cost is the same and its derivative exists at zero.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -305,6 +306,14 @@ KERNELS: dict[Callable, tuple[Callable, tuple[str, ...], tuple[str, ...]]] = {
 BACKENDS = ("numba", "numpy")
 
 
+@functools.lru_cache(maxsize=None)
+def _upper_pairs(K: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(K) as int64, read-only (shared by every problem)."""
+    k, l = (a.astype(np.int64) for a in np.triu_indices(K))
+    k.flags.writeable = l.flags.writeable = False
+    return k, l
+
+
 # --- the problem ------------------------------------------------------------------------------------------------
 
 
@@ -372,14 +381,14 @@ class Problem:
             offset += E * R
             if K > 1 and np.any(np.diff(np.sort(t.index, 1), axis=1) == 0):
                 raise ValueError(f"Problem: an edge of term {t.name!r} reads one entry of z twice")
-            k, l = np.triu_indices(K)  # each pair of an edge's entries once: its block J_e^T J_e is symmetric
+            k, l = _upper_pairs(K)  # each pair of an edge's entries once: its block J_e^T J_e is symmetric
             self._pairs.append(k * K + l)
             if backend == "numba":
                 kernel, per_edge, scalars = KERNELS[t.fn]
                 consts = tuple(np.ascontiguousarray(np.broadcast_to(np.asarray(t.kwargs[name], np.float64),
                                                                     (E, 2) if name == "points" else (E,)))
                                for name in per_edge) + tuple(float(t.kwargs[name]) for name in scalars)
-                self._kernels.append((kernel, consts, k.astype(np.int64), l.astype(np.int64)))
+                self._kernels.append((kernel, consts, k, l))
             p = position[t.index]  # (E, K) banded position of each read entry, -1 fixed
             pk, pl = p[:, k], p[:, l]  # (E, P)
             lo, hi = np.minimum(pk, pl), np.maximum(pk, pl)
@@ -393,12 +402,14 @@ class Problem:
         self.bandwidth = bandwidth
         """u: H[i, j] = 0 for |i - j| > u in the banded order"""
         u, dump = bandwidth, (bandwidth + 1) * n
-        # upper banded storage: H[i, j] (i <= j) at ab[u + i - j, j]
-        hpos = [np.where(valid, (u + lo - hi) * n + hi, dump).astype(np.int64) for lo, hi, valid in pairs]  # (E, P)
+        # upper banded storage: H[i, j] (i <= j) at ab[u + i - j, j], ab in Fortran order (what LAPACK reads: no
+        # copy), so the flat position is j (u + 1) + u + i - j
+        hpos = [np.where(valid, hi * (u + 1) + u + lo - hi, dump).astype(np.int64) for lo, hi, valid in pairs]  # (E, P)
         self._hpos_terms = hpos
         self._gpos_terms = [g.reshape(t.index.shape).astype(np.int64) for g, t in zip(gcols, self.terms)]  # (E, K)
-        self._hpos = np.concatenate([h.ravel() for h in hpos]) if pairs else np.zeros(0, np.int64)
-        self._gpos = np.concatenate(gcols) if gcols else np.zeros(0, np.int64)
+        if backend == "numpy":  # bincount's positions, all terms at once
+            self._hpos = np.concatenate([h.ravel() for h in hpos]) if pairs else np.zeros(0, np.int64)
+            self._gpos = np.concatenate(gcols) if gcols else np.zeros(0, np.int64)
         self._column = column
         self._csr = None
         self._cache_x: np.ndarray | None = None
@@ -427,23 +438,23 @@ class Problem:
         return r, blocks
 
     def normal_equations(self, r: np.ndarray, blocks: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """H = J^T J in upper banded storage ab (bandwidth + 1, n) (banded order, diagonal in the last row) and
-        g = J^T r (n,) (x's order), from `evaluate`'s output."""
+        """H = J^T J in upper banded storage ab (bandwidth + 1, n), Fortran order (banded order, diagonal in the
+        last row) and g = J^T r (n,) (x's order), from `evaluate`'s output."""
         n = self.num_free
         if not blocks:
-            return np.zeros((self.bandwidth + 1, n)), np.zeros(n)
+            return np.zeros((self.bandwidth + 1, n), order="F"), np.zeros(n)
         size = (self.bandwidth + 1) * n
         if self.backend == "numba":
             ab, g = np.zeros(size + 1), np.zeros(n + 1)  # the last entries: the fixed entries' dump slots
             for J, sl, hpos, gpos, (_, _, pk, pl) in zip(blocks, self._slices, self._hpos_terms, self._gpos_terms,
                                                         self._kernels):
                 tk.accumulate_normal(J, r[sl], hpos, gpos, pk, pl, ab, g)
-            return ab[:size].reshape(self.bandwidth + 1, n), g[:n]
+            return ab[:size].reshape(n, self.bandwidth + 1).T, g[:n]
         hh = np.concatenate([np.matmul(J.transpose(0, 2, 1), J).reshape(len(J), -1)[:, pairs].ravel()  # J_e^T J_e
                              for J, pairs in zip(blocks, self._pairs)])  # (E, K, K): its upper triangle (E, P)
         gg = np.concatenate([np.matmul(r[sl].reshape(J.shape[:2])[:, None, :], J).ravel()  # J_e^T r_e (E, 1, K)
                              for J, sl in zip(blocks, self._slices)])
-        ab = np.bincount(self._hpos, weights=hh, minlength=size + 1)[:size].reshape(self.bandwidth + 1, n)
+        ab = np.bincount(self._hpos, weights=hh, minlength=size + 1)[:size].reshape(n, self.bandwidth + 1).T
         g = np.bincount(self._gpos, weights=gg, minlength=n + 1)[:n]
         return ab, g
 
@@ -536,7 +547,7 @@ def levenberg_marquardt(problem: Problem, x0: np.ndarray, lower: np.ndarray, ite
         if lam is None:
             lam = 1e-5 * float(ab[-1].max() or 1.0)  # the diagonal: the last row of the upper banded storage
         for _ in range(max_trials):
-            damped = ab.copy()
+            damped = ab.copy(order="F")
             damped[-1] += lam
             try:
                 step = problem.solve(damped, -g)

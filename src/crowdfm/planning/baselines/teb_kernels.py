@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")  # numpy's error model: x / 0 is inf, as in teb_edges
 TWO_PI = 2.0 * math.pi
@@ -300,19 +301,36 @@ def visibility(z, index, sw, fov, threshold, eps, r, J):
 @numba.njit(**_JIT)
 def accumulate_normal(J, r, hpos, gpos, pk, pl, ab, g):
     """Adds one term's J^T J (upper triangle pairs (pk, pl) of each edge, at flat positions hpos (E, P) of the
-    banded storage `ab`) and J^T r (at gpos (E, K) of g) in place. J (E, R, K), r (E * R,)."""
+    banded storage `ab`) and J^T r (at gpos (E, K) of g) in place. J (E, R, K), r (E * R,).
+
+    The sums run over the residual components in order, as J_e^T J_e written out does, but skip the components
+    whose Jacobian row is all zero (an inactive penalty, a zero weight), and the edges with no other: they add
+    exact zeros (r * 0 is 0 for a finite r; a non-finite one is kept), so the sums are the same bits."""
     E, R, K = J.shape
     P = pk.shape[0]
+    rows = np.empty(R, np.int64)
     for e in range(E):
         Je = J[e]
+        m = 0
+        for c in range(R):
+            keep = not math.isfinite(r[e * R + c])
+            for k in range(K):
+                if keep or Je[c, k] != 0.0:
+                    keep = True
+                    break
+            if keep:
+                rows[m] = c
+                m += 1
+        if m == 0:
+            continue
         for p in range(P):
             k, l = pk[p], pl[p]
             s = 0.0
-            for c in range(R):
-                s += Je[c, k] * Je[c, l]
+            for q in range(m):
+                s += Je[rows[q], k] * Je[rows[q], l]
             ab[hpos[e, p]] += s
         for k in range(K):
             s = 0.0
-            for c in range(R):
-                s += r[e * R + c] * Je[c, k]
+            for q in range(m):
+                s += r[e * R + rows[q]] * Je[rows[q], k]
             g[gpos[e, k]] += s
