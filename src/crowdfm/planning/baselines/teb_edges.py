@@ -364,7 +364,7 @@ class Problem:
         rank[self._order] = np.arange(n)
         column = np.full(len(self.z), -1)
         column[self.free] = np.arange(n)
-        position = np.full(len(self.z), -1)
+        position = np.full(len(self.z), -1, np.int64)
         position[self.free] = rank
         self.terms = [t for t in terms if len(t.index)]
         self.sizes: dict[str, int] = {}
@@ -389,13 +389,9 @@ class Problem:
                                                                     (E, 2) if name == "points" else (E,)))
                                for name in per_edge) + tuple(float(t.kwargs[name]) for name in scalars)
                 self._kernels.append((kernel, consts, k, l))
-            p = position[t.index]  # (E, K) banded position of each read entry, -1 fixed
-            pk, pl = p[:, k], p[:, l]  # (E, P)
-            lo, hi = np.minimum(pk, pl), np.maximum(pk, pl)
-            valid = lo >= 0
-            if valid.any():
-                bandwidth = max(bandwidth, int((hi - lo)[valid].max()))
-            pairs.append((lo, hi, valid))
+            index = np.ascontiguousarray(t.index, np.int64)
+            bandwidth = max(bandwidth, int(tk.pair_bandwidth(position, index, k, l)))
+            pairs.append((index, k, l))
             c = column[t.index]
             gcols.append(np.where(c >= 0, c, n).ravel())  # fixed entries into a dump slot
         self.num_residuals = offset
@@ -404,7 +400,10 @@ class Problem:
         u, dump = bandwidth, (bandwidth + 1) * n
         # upper banded storage: H[i, j] (i <= j) at ab[u + i - j, j], ab in Fortran order (what LAPACK reads: no
         # copy), so the flat position is j (u + 1) + u + i - j
-        hpos = [np.where(valid, hi * (u + 1) + u + lo - hi, dump).astype(np.int64) for lo, hi, valid in pairs]  # (E, P)
+        hpos = []  # per term (E, P)
+        for index, k, l in pairs:
+            hpos.append(np.empty((len(index), len(k)), np.int64))
+            tk.pair_positions(position, index, k, l, u, dump, hpos[-1])
         self._hpos_terms = hpos
         self._gpos_terms = [g.reshape(t.index.shape).astype(np.int64) for g, t in zip(gcols, self.terms)]  # (E, K)
         if backend == "numpy":  # bincount's positions, all terms at once

@@ -334,3 +334,30 @@ def accumulate_normal(J, r, hpos, gpos, pk, pl, ab, g):
             for q in range(m):
                 s += r[e * R + rows[q]] * Je[rows[q], k]
             g[gpos[e, k]] += s
+
+
+@numba.njit(**_JIT)
+def pair_bandwidth(position, index, pk, pl):
+    """The largest |position[a] - position[b]| over the entry pairs (pk, pl) of the edges index (E, K) whose both
+    entries are free (position >= 0); 0 when none."""
+    u = 0
+    for e in range(index.shape[0]):
+        for p in range(pk.shape[0]):
+            a, b = position[index[e, pk[p]]], position[index[e, pl[p]]]
+            if a >= 0 and b >= 0:
+                u = max(u, abs(a - b))
+    return u
+
+
+@numba.njit(**_JIT)
+def pair_positions(position, index, pk, pl, u, dump, out):
+    """out (E, P): the flat position in Fortran-ordered upper banded storage (bandwidth u) of H[i, j], i <= j the
+    banded positions of each edge's entry pair (pk, pl), or `dump` when either entry is fixed."""
+    for e in range(index.shape[0]):
+        for p in range(pk.shape[0]):
+            a, b = position[index[e, pk[p]]], position[index[e, pl[p]]]
+            if a >= 0 and b >= 0:
+                lo, hi = min(a, b), max(a, b)
+                out[e, p] = hi * (u + 1) + u + lo - hi
+            else:
+                out[e, p] = dump
