@@ -314,6 +314,7 @@ def test_the_full_pipeline_uses_the_measured_safety_model_and_vanilla_cfm_the_pl
     from crowdfm.planning.selection import SafetyModel
 
     assert CROWDFM_SAFETY != SafetyModel() and CROWDFM_SAFETY.evade and CROWDFM_SAFETY.ghost_radius > 0
+    assert CROWDFM_SAFETY.ped_growth == 0.2 and SafetyModel().ped_growth == 0.0
     for name in ("crowdfm", "crowdfm-cost"):
         assert planner(name, checkpoint).config.safety == CROWDFM_SAFETY
     for name in ("cfm", "cfm-noguide"):

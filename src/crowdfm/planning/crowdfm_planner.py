@@ -300,12 +300,16 @@ def _variant(name: str, **defaults):
 _variant("cfm", project=False, selector="cost")
 _variant("cfm-noguide", project=False, selector="cost", guidance=GuidanceConfig(scale=0.0))
 CROWDFM_SAFETY = SafetyModel(projection=Clearance(ped=0.3, point=0.1), guidance=Clearance(ped=0.3, point=0.5),
-                              prefer=0.15, evade=True, ghost_radius=0.35)
+                              ped_growth=0.2, prefer=0.15, evade=True, ghost_radius=0.35)
 """the safety model of the full pipeline (crowdfm, crowdfm-cost): wider projection and guidance margins around
-people, a margin tier in the selection, evasion when nothing is collision-free, LiDAR returns on tracked people
-left out. Paired against SafetyModel()'s defaults on seeds 1000-1049 (35 pedestrians; README "Closed loop, 50
-seeds"): lobby_35 42/50 against 31/50 (13 : 2, exact McNemar p = 0.0074), freiburg_35 22/50 against 9/50 (15 : 2,
-p = 0.0023). The flow-only baselines cfm and cfm-noguide keep SafetyModel() (the paper's vanilla CFM)."""
+people, a collision-free margin around people that grows 0.2 m per second of look-ahead, a margin tier in the
+selection, evasion when nothing is collision-free, LiDAR returns on tracked people left out. Paired against
+SafetyModel()'s defaults on seeds 1000-1049 (35 pedestrians; README "Safety-model switches"): lobby_35 42/50
+against 31/50 (13 : 2, exact McNemar p = 0.0074), freiburg_35 22/50 against 9/50 (15 : 2, p = 0.0023). The growth
+(0.2 m/s: the simulator's median prediction error grows at 0.18-0.27 m/s, `bench/prediction_error.py`) against
+none, seeds 1000-1049 (README "Margins that grow with look-ahead"): lobby_35 48/50 against 36/50 (13 : 1,
+p = 0.0018), freiburg_35 37/50 against 26/50 (20 : 9, p = 0.061), cumberland_35 44/50 against 43/50 (6 : 5, p = 1).
+The flow-only baselines cfm and cfm-noguide keep SafetyModel() (the paper's vanilla CFM)."""
 
 _variant("crowdfm", selector="scorer", safety=CROWDFM_SAFETY)
 _variant("crowdfm-cost", selector="cost", safety=CROWDFM_SAFETY)
