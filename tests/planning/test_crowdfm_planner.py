@@ -151,7 +151,9 @@ def test_projected_candidates_meet_the_initial_conditions(checkpoint, velocity, 
     obs = crowded(seed=3)
     obs.velocity[:], obs.acceleration[:] = velocity, acceleration
     for name in PROJECTED:
-        cands = planner(name, checkpoint).plan(obs).candidates.astype(np.float64)  # (K, 2, 11)
+        # (K, 2, 11): the projected ones; when nothing is free the evasion's options (the straight stop, a fit
+        # that is not projected) follow them
+        cands = planner(name, checkpoint).plan(obs).candidates[:K].astype(np.float64)
         np.testing.assert_allclose(cands @ DEFAULT_BASIS.P[0], 0.0, atol=1e-4)  # (K, 2) start at the origin
         np.testing.assert_allclose(cands @ DEFAULT_BASIS.Pdot[0], np.broadcast_to(velocity, (K, 2)), atol=1e-4)
         np.testing.assert_allclose(cands @ DEFAULT_BASIS.Pddot[0], np.broadcast_to(acceleration, (K, 2)), atol=1e-3)
