@@ -341,3 +341,15 @@ def test_a_planner_that_cannot_run_by_default_is_skipped_with_a_note_unless_its_
         assert name not in {c.label for c in every.cells} and "crowdfm" in {c.label for c in every.cells}
     else:
         assert labels == {"goal", name, f"{name}-mine"}
+
+def test_the_shipped_sweep_files_resolve():
+    """Every sweep file in bench/sweeps loads and resolves (planners, settings and worlds exist), so the README's
+    commands that name them run."""
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "bench" / "sweeps"
+    files = sorted(folder.glob("*.json"))
+    assert files
+    for path in files:
+        tables = B.resolve(B.load_sweep(str(path)), str(path))
+        assert tables and all(t.cells for t in tables), path.name
