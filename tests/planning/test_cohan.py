@@ -4,6 +4,7 @@ mode machine on scripted situations, odd observations and the config's checks.""
 
 import numpy as np
 import pytest
+from references import grid_dijkstra
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -424,7 +425,6 @@ def _brute_force_path_cost(points, still, subgoal, cfg):
     cost 1 + inflated_cost x (1 - (d - inscribed) / (inflation - inscribed)) per metre) and a heapq Dijkstra
     over it, 8-connected without corner cutting, edge = length x mean cell cost, between the cells of the robot
     and the subgoal (inf: none)."""
-    import heapq
     res, m = cfg.costmap_resolution, cfg.costmap_margin
     lo = np.minimum(0.0, subgoal) - m
     nx, ny = (int(v) for v in np.ceil((np.maximum(0.0, subgoal) + m - lo) / res))
@@ -441,25 +441,7 @@ def _brute_force_path_cost(points, still, subgoal, cfg):
     start, goal = (tuple(int(v) for v in np.floor((q - lo) / res)) for q in (np.zeros(2), subgoal))
     if not (free[start] and free[goal]):
         return None  # the planner snaps such ends to the nearest free cell: not compared
-    best, heap = {start: 0.0}, [(0.0, start)]
-    while heap:
-        d, (x, y) = heapq.heappop(heap)
-        if (x, y) == goal:
-            return d
-        if d > best[(x, y)]:
-            continue
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                u, v = x + dx, y + dy
-                if (dx, dy) == (0, 0) or not (0 <= u < nx and 0 <= v < ny) or not free[u, v]:
-                    continue
-                if dx and dy and not (free[x + dx, y] and free[x, y + dy]):
-                    continue
-                nd = d + np.hypot(dx, dy) * res * (cost[x, y] + cost[u, v]) / 2
-                if nd < best.get((u, v), np.inf):
-                    best[(u, v)] = nd
-                    heapq.heappush(heap, (nd, (u, v)))
-    return np.inf
+    return grid_dijkstra(free, cost, res, start, goal)
 
 
 @given(seed=st.integers(0, 2**31 - 1))

@@ -1,8 +1,8 @@
-import heapq
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from references import grid_dijkstra
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -29,27 +29,7 @@ def min_wall_distance(path, walls, step=0.02):
 
 def reference_cost(free, cost, res, start, goal):
     """Plain heapq Dijkstra on the 8-connected grid (no corner cutting), edge = length x mean cell cost."""
-    nx, ny = free.shape
-    best = {goal: 0.0}
-    heap = [(0.0, goal)]
-    while heap:
-        d, (x, y) = heapq.heappop(heap)
-        if (x, y) == start:
-            return d
-        if d > best[(x, y)]:
-            continue
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                u, v = x + dx, y + dy
-                if (dx, dy) == (0, 0) or not (0 <= u < nx and 0 <= v < ny) or not free[u, v]:
-                    continue
-                if dx and dy and not (free[x + dx, y] and free[x, y + dy]):
-                    continue
-                nd = d + np.hypot(dx, dy) * res * (cost[x, y] + cost[u, v]) / 2
-                if nd < best.get((u, v), np.inf):
-                    best[(u, v)] = nd
-                    heapq.heappush(heap, (nd, (u, v)))
-    return np.inf
+    return grid_dijkstra(free, cost, res, goal, start)
 
 
 def test_grid_rasterises_and_inflates_walls():

@@ -39,6 +39,18 @@ def _point(name: str, value) -> np.ndarray:
     return arr
 
 
+def _grid_bounds(bounds, resolution: float, inflation: float) -> tuple[float, float, float, float]:
+    """Check a grid's resolution, inflation and bounds (xmin, ymin, xmax, ymax); the bounds as floats."""
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise ConfigError(f"resolution must be a positive number of metres, got {resolution!r}")
+    if not (np.isfinite(inflation) and inflation >= 0):
+        raise ConfigError(f"inflation must be a finite number >= 0, got {inflation!r}")
+    xmin, ymin, xmax, ymax = (float(b) for b in np.asarray(bounds, dtype=np.float64).reshape(4))
+    if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmax > xmin and ymax > ymin):
+        raise ScenarioError(f"bounds must be finite (xmin, ymin, xmax, ymax) with max > min, got {bounds!r}")
+    return xmin, ymin, xmax, ymax
+
+
 @dataclass(frozen=True, eq=False)
 class OccupancyGrid:
     distance: np.ndarray
@@ -62,13 +74,7 @@ class OccupancyGrid:
     @classmethod
     def from_walls(cls, walls, bounds, resolution: float = 0.1, inflation: float = 0.3) -> "OccupancyGrid":
         """Rasterise `walls` (W, 4) [x1, y1, x2, y2] over `bounds` (xmin, ymin, xmax, ymax)."""
-        if not (np.isfinite(resolution) and resolution > 0):
-            raise ConfigError(f"resolution must be a positive number of metres, got {resolution!r}")
-        if not (np.isfinite(inflation) and inflation >= 0):
-            raise ConfigError(f"inflation must be a finite number >= 0, got {inflation!r}")
-        xmin, ymin, xmax, ymax = (float(b) for b in np.asarray(bounds, dtype=np.float64).reshape(4))
-        if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmax > xmin and ymax > ymin):
-            raise ScenarioError(f"bounds must be finite (xmin, ymin, xmax, ymax) with max > min, got {bounds!r}")
+        xmin, ymin, xmax, ymax = _grid_bounds(bounds, resolution, inflation)
         walls = np.asarray(walls, dtype=np.float64)
         walls = walls.reshape(0, 4) if walls.size == 0 else walls
         if walls.ndim != 2 or walls.shape[1] != 4:
@@ -109,13 +115,7 @@ class OccupancyGrid:
     def from_points(cls, points, bounds, resolution: float = 0.1, inflation: float = 0.3) -> "OccupancyGrid":
         """The cells of `bounds` (xmin, ymin, xmax, ymax) holding any of `points` (P, 2) are walls (points
         outside the bounds are dropped): a scan's returns as a map (planner "cohan"'s local costmap)."""
-        if not (np.isfinite(resolution) and resolution > 0):
-            raise ConfigError(f"resolution must be a positive number of metres, got {resolution!r}")
-        if not (np.isfinite(inflation) and inflation >= 0):
-            raise ConfigError(f"inflation must be a finite number >= 0, got {inflation!r}")
-        xmin, ymin, xmax, ymax = (float(b) for b in np.asarray(bounds, dtype=np.float64).reshape(4))
-        if not (np.isfinite([xmin, ymin, xmax, ymax]).all() and xmax > xmin and ymax > ymin):
-            raise ScenarioError(f"bounds must be finite (xmin, ymin, xmax, ymax) with max > min, got {bounds!r}")
+        xmin, ymin, xmax, ymax = _grid_bounds(bounds, resolution, inflation)
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         check_finite("points", points)
         size = np.ceil(np.array([xmax - xmin, ymax - ymin]) / resolution)
