@@ -42,13 +42,13 @@ from crowdfm.robot import RobotSpec
 from crowdfm.trajectory import DEFAULT_BASIS, BernsteinBasis
 
 USES = ("projection", "free", "guidance", "contact")
+"""what the safety model's distances are for; "contact" is the world's contact distance itself (no margin)"""
 ESCAPE_HEADINGS = (-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0)
 """degrees from the robot's heading that the escape manoeuvres steer to (`CostFunction.escapes`)"""
 ESCAPE_SPEEDS = (1.0, 0.5)
 """their speeds, times RobotSpec.v_max"""
 ESCAPE_DT = 0.1
 """s, their control step (the velocity baselines' 10 Hz)"""
-"""what the safety model's distances are for; "contact" is the world's contact distance itself (no margin)"""
 
 
 def _check_nonnegative(owner: str, **values) -> None:
@@ -113,7 +113,8 @@ class SafetyModel:
 
     def __post_init__(self):
         _check_nonnegative("SafetyModel", ped_radius=self.ped_radius, point_radius=self.point_radius,
-                           ped_growth=self.ped_growth, prefer=self.prefer, evade_slack=self.evade_slack, ghost_radius=self.ghost_radius)
+                           ped_growth=self.ped_growth, prefer=self.prefer, evade_slack=self.evade_slack,
+                           ghost_radius=self.ghost_radius)
         for name in ("evade_horizon", "safe_horizon"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
@@ -151,6 +152,7 @@ class SafetyModel:
         is_ped = torch.zeros_like(base)
         is_ped[obstacles.num_static:] = 1.0
         return base[:, None] + self.ped_growth * is_ped[:, None] * times.to(base.dtype)[None]
+
 
 # ---------------------------------------------------------------------------------------------- cost terms
 def sq_dist(positions: torch.Tensor, obstacles_xy: torch.Tensor) -> torch.Tensor:
