@@ -126,7 +126,8 @@ def test_scene_row_on_a_hand_made_case():
     # the scorer likes candidate 3 best (blocked), then 6: it gets 6, |offset| = 2.5 m
     row = scene_hlp(cands, FixedLogits([0, 1, 2, 9, 0, 0, 5, 0]), J)
     assert row == {"samples": 1, "scorer": pytest.approx(2.5), "cost": pytest.approx(0.0, abs=1e-6),
-                   "constant_velocity": pytest.approx(0.0, abs=1e-6), "best_of_k": pytest.approx(0.0, abs=1e-6)}
+                   "constant_velocity": pytest.approx(0.0, abs=1e-6), "best_of_k": pytest.approx(0.0, abs=1e-6),
+                   "scorer_without_rule": pytest.approx(1.0)}  # without the rule: candidate 3, |offset| 1 m
     without_best = cands.subset(np.array([0]))
     without_best.candidates[0, 0, 1] += 5.0  # candidate 0 moved 5 m away: the floor becomes 1 m (candidates 2, 3)
     assert scene_hlp(without_best, FixedLogits([0] * K), J)["best_of_k"] == pytest.approx(1.0, abs=1e-5)
@@ -163,7 +164,7 @@ def test_hlp_with_a_checkpoint_on_straight_walkers(flow_dir, tmp_path):
     assert list(result["scenes"]) == ["eth", "zara"]
     for scene, path in zip(["eth", "zara"], files):
         row = result["scenes"][scene]
-        assert set(row) == {"samples", *SELECTORS}
+        assert set(row) == {"samples", *SELECTORS, "scorer_without_rule"}
         assert row["samples"] == len(list(human_samples(path, 4, 0.2, HUMAN)))
         assert row["constant_velocity"] == pytest.approx(0.0, abs=1e-5)
         assert 0 < row["best_of_k"] <= min(row["scorer"], row["cost"])

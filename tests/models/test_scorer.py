@@ -54,11 +54,11 @@ def test_shapes_and_context_token_count(velocity_token):
     scorer = small_scorer(encoder=enc)  # context width 16 projected to the scorer's 32
     inputs, cand = random_inputs(3, g), random_candidates(3, 5, g)
     tokens = scorer.encode(inputs)
-    assert tokens.shape == (3, enc.num_tokens, 16)
+    assert tokens.shape == (3, enc.num_tokens, 32)  # projected to the scorer's width
     logits = scorer(inputs, cand)
     assert logits.shape == (3, 5) and torch.isfinite(logits).all()
     torch.testing.assert_close(logits, scorer.score(cand, tokens))
-    wrong = torch.zeros(3, enc.num_tokens + 1, 16)
+    wrong = torch.zeros(3, enc.num_tokens + 1, 32)
     with pytest.raises(CrowdFMError, match="context must have shape"):
         scorer.score(cand, wrong)
     with pytest.raises(CrowdFMError, match="candidates must have shape"):

@@ -325,3 +325,15 @@ def test_the_full_pipeline_uses_the_measured_safety_model_and_vanilla_cfm_the_pl
 
     built = build_planner("crowdfm", {"safety.evade": False})
     assert built.config.safety.evade is False and built.config.safety.ghost_radius == CROWDFM_SAFETY.ghost_radius
+
+
+def test_keep_going_makes_the_last_candidate_the_constant_velocity_path(checkpoint):
+    obs = crowded().sanitized()
+    plain, _, _ = planner("cfm-noguide", checkpoint).candidates(obs)
+    kept, _, _ = planner("cfm-noguide", checkpoint, keep_going=True).candidates(obs)  # no guidance, no projection
+    np.testing.assert_allclose(kept[-1].numpy(), DEFAULT_BASIS.straight_line(np.zeros(2), obs.velocity), atol=1e-6)
+    torch.testing.assert_close(kept[:-1], plain[:-1])  # the same noise: the other K - 1 samples unchanged
+    projected, residual, _ = planner("crowdfm-cost", checkpoint, keep_going=True).candidates(obs)
+    assert projected.shape == (K, 2, 11) and torch.isfinite(projected).all() and residual.shape == (K,)
+    with pytest.raises(Exception, match="keep_going"):
+        CrowdFMConfig(keep_going="yes")

@@ -57,6 +57,11 @@ MAX_VALUE = 1e6
 HISTORY_STEPS = 2
 """frame steps of history a sample needs: one for the velocity, one more for the acceleration"""
 
+PAST_TIMES = (0.5, 1.0, 1.5, 2.0, 2.5)
+"""seconds before the present at which `sample_history` gives positions (the ego's own past path, its odometry,
+and the observed people's): linear interpolation between recorded frames, masked where a track has no frame
+(before its start, or across a gap)"""
+
 # Recording locations: files of one location belong to one split (never tune on the scene you report).
 _SCENES = {"biwi_eth": "eth", "biwi_hotel": "hotel", "crowds_zara": "zara", "students": "univ", "uni_examples": "univ"}
 
@@ -265,7 +270,8 @@ def _frame_table(tracks: Tracks, step: int, dt: float) -> dict[int, tuple[np.nda
 
 
 def _nearest_peds(ego_ids, pos, yaw, ids, others_pos, others_vel, cfg: HumanConfig):
-    """Tracked pedestrians for E egos at one frame among P people: (peds (E, M, 4), mask (E, M))."""
+    """Tracked pedestrians for E egos at one frame among P people: (peds (E, M, 4), mask (E, M), their ids (E, M),
+    -1 where masked)."""
     rel = _rotate_into(yaw, others_pos[None] - pos[:, None])  # (E, P, 2)
     rel_v = _rotate_into(yaw, np.broadcast_to(others_vel, rel.shape))  # (E, P, 2)
     dist = np.linalg.norm(rel, axis=-1)  # (E, P)
@@ -279,18 +285,13 @@ def _nearest_peds(ego_ids, pos, yaw, ids, others_pos, others_vel, cfg: HumanConf
     peds_mask = np.zeros((len(pos), cfg.num_peds), bool)
     peds[:, :m] = np.where(mask[..., None], tracks, 0.0)
     peds_mask[:, :m] = mask
-    return peds, peds_mask
+    near_ids = np.full((len(pos), cfg.num_peds), -1, np.int64)
+    near_ids[:, :m] = np.where(mask, ids[near], -1)
+    return peds, peds_mask, near_ids
 
 
-def human_samples(path: str | Path, stride: int = 1, min_speed: float = 0.0,
-                  config: HumanConfig = HumanConfig()) -> Iterator[HumanSample]:
-    """Samples of one ETH/UCY file in frame order.
-
-    The file is read and checked at once (bad input raises here); the observations are built as the returned
-    iterator is consumed, so a caller can stop early without paying for every LiDAR scan.
-    stride: keep every stride-th frame step (aligned across people, so a kept frame samples everybody).
-    min_speed: skip samples whose mean speed over the horizon is below this (m/s): people standing still.
-    """
+def _samples_of(path: str | Path, stride: int, min_speed: float, config: HumanConfig) -> tuple[dict, Tracks, int]:
+    """The samples of one file (arrays with leading dim S, in frame order), its tracks and frame step."""
     if not (isinstance(stride, int) and stride >= 1):
         raise ConfigError(f"stride must be an integer >= 1, got {stride!r}")
     if not (math.isfinite(min_speed) and min_speed >= 0):
@@ -303,8 +304,73 @@ def human_samples(path: str | Path, stride: int = 1, min_speed: float = 0.0,
     s["id"] = np.concatenate([np.full(len(t["frame"]), pid) for pid, t in per_track])
     keep = s["speed"] >= min_speed
     order = np.argsort(s["frame"][keep], kind="stable")
-    s = {k: v[keep][order] for k, v in s.items()}
+    return {k: v[keep][order] for k, v in s.items()}, tracks, step
+
+
+def human_samples(path: str | Path, stride: int = 1, min_speed: float = 0.0,
+                  config: HumanConfig = HumanConfig()) -> Iterator[HumanSample]:
+    """Samples of one ETH/UCY file in frame order.
+
+    The file is read and checked at once (bad input raises here); the observations are built as the returned
+    iterator is consumed, so a caller can stop early without paying for every LiDAR scan.
+    stride: keep every stride-th frame step (aligned across people, so a kept frame samples everybody).
+    min_speed: skip samples whose mean speed over the horizon is below this (m/s): people standing still.
+    """
+    s, tracks, step = _samples_of(path, stride, min_speed, config)
     return _observe(s, _frame_table(tracks, step, config.frame_dt), config, scene_name(path), Path(path).stem)
+
+
+def track_positions(frames: np.ndarray, xy: np.ndarray, query: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of one track (frames (T,) increasing, xy (T, 2)) at the fractional frame numbers `query` (Q,):
+    linear between the two recorded frames around each, which must be consecutive (`step` apart); (Q, 2) and a
+    validity mask (Q,), False (position zero) before the track's first frame, after its last or across a gap."""
+    count = len(frames)
+    lo = np.searchsorted(frames, query, side="right") - 1  # (Q,) the last recorded frame <= query
+    lo_c = np.clip(lo, 0, count - 1)
+    exact = (lo >= 0) & (frames[lo_c] == query)
+    up = np.clip(np.where(exact, lo_c, lo_c + 1), 0, count - 1)
+    valid = (lo >= 0) & (exact | ((lo + 1 < count) & (frames[up] - frames[lo_c] == step)))
+    w = np.where(exact, 0.0, (query - frames[lo_c]) / step)  # (Q,) weight of the later frame
+    pos = (1.0 - w)[:, None] * xy[lo_c] + w[:, None] * xy[up]  # (Q, 2)
+    return np.where(valid[:, None], pos, 0.0), valid
+
+
+def sample_history(path: str | Path, stride: int = 1, min_speed: float = 0.0, config: HumanConfig = HumanConfig(),
+                   times: tuple[float, ...] = PAST_TIMES) -> dict[str, np.ndarray]:
+    """The recent past of every sample of `human_samples(path, stride, min_speed, config)`, in the same order:
+
+        ped_id (S,), frame (S,)       the sample's key (as `HumanSample`)
+        past (S, H, 2)                the person's own positions `times` seconds ago (their odometry), ego frame
+        past_mask (S, H)              True where recorded
+        peds_past (S, M, H, 2)        the positions then of the people in `Observation.peds` (same rows), ego frame
+        peds_past_mask (S, M, H)      True where that person was recorded then (False on padded rows)
+
+    Only the tracks are read (no LiDAR scan): cheap next to making the samples themselves."""
+    s, tracks, step = _samples_of(path, stride, min_speed, config)
+    table = _frame_table(tracks, step, config.frame_dt)
+    lags = np.asarray(times, np.float64) / config.frame_dt * step  # (H,) frames before the present
+    n, h, m = len(s["frame"]), len(times), config.num_peds
+    out = {"ped_id": s["id"].astype(np.int64), "frame": s["frame"].astype(np.int64),
+           "past": np.zeros((n, h, 2)), "past_mask": np.zeros((n, h), bool),
+           "peds_past": np.zeros((n, m, h, 2)), "peds_past_mask": np.zeros((n, m, h), bool)}
+    uniq, starts = np.unique(s["frame"], return_index=True)
+    for fr, a, b in zip(uniq, starts, np.r_[starts[1:], n]):
+        e = {k: v[a:b] for k, v in s.items()}
+        yaw = _ego_yaw(e["vel"], e["subgoal"] - e["pos"], config.stationary_speed)
+        ids, others_pos, others_vel = table[int(fr)]
+        _, _, near = _nearest_peds(e["id"], e["pos"], yaw, ids, others_pos, others_vel, config)  # (E, M)
+        query = fr - lags  # (H,)
+        for k in range(b - a):
+            for j, pid in enumerate([e["id"][k], *near[k]]):  # the ego, then the rows of its peds
+                if pid < 0:
+                    continue
+                pos, ok = track_positions(*tracks[int(pid)], query, step)  # (H, 2) world, (H,)
+                ego = np.where(ok[:, None], _rotate_into(yaw[k:k + 1], (pos - e["pos"][k])[None])[0], 0.0)
+                if j == 0:
+                    out["past"][a + k], out["past_mask"][a + k] = ego, ok
+                else:
+                    out["peds_past"][a + k, j - 1], out["peds_past_mask"][a + k, j - 1] = ego, ok
+    return out
 
 
 def _observe(s: dict, table: dict, config: HumanConfig, scene: str, source: str) -> Iterator[HumanSample]:
@@ -315,7 +381,7 @@ def _observe(s: dict, table: dict, config: HumanConfig, scene: str, source: str)
         e = {k: v[a:b] for k, v in s.items()}  # the E egos at this frame
         yaw = _ego_yaw(e["vel"], e["subgoal"] - e["pos"], config.stationary_speed)
         ids, others_pos, others_vel = table[int(fr)]
-        peds, peds_mask = _nearest_peds(e["id"], e["pos"], yaw, ids, others_pos, others_vel, config)
+        peds, peds_mask, _ = _nearest_peds(e["id"], e["pos"], yaw, ids, others_pos, others_vel, config)
         subgoal = _rotate_into(yaw, e["subgoal"] - e["pos"])  # (E, 2)
         goal = _rotate_into(yaw, e["goal"] - e["pos"])
         vel, acc = _rotate_into(yaw, e["vel"]), _rotate_into(yaw, e["acc"])

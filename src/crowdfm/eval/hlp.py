@@ -11,6 +11,7 @@ location, `crowdfm.data.human.scene_name`) we report the mean over its samples o
                        `crowdfm-cost`'s), the one that made the candidates
     constant_velocity  the person's current velocity extrapolated over the horizon (no candidates)
     best_of_k          the candidate closest to the person: the floor any selector of these candidates reaches
+    scorer_without_rule (not in the bar chart) the scorer's top candidate among all K, without the planners' rule
 
 Scorer and cost choose as the `crowdfm` planners do (`crowdfm.planning.selection.free_first`): collision-free
 candidates first (against every point and pedestrian predicted at constant velocity, by that planner's safety
@@ -44,8 +45,15 @@ from crowdfm.models.scorer import Scorer
 from crowdfm.models.scorer_checkpoint import load_scorer
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.selection import free_first
-from crowdfm.train.candidates import CandidateConfig, CandidateSet, cost_and_free, load_candidates, load_flow
-from crowdfm.train.scorer import TrainScorerConfig, fit_scorer
+from crowdfm.train.candidates import (
+    CandidateConfig,
+    CandidateSet,
+    attach_history,
+    cost_and_free,
+    load_candidates,
+    load_flow,
+)
+from crowdfm.train.scorer import TrainScorerConfig, fit_scorer, selector_logits
 from crowdfm.trajectory import DEFAULT_BASIS, mean_waypoint_distance
 
 SELECTORS = ("scorer", "cost", "constant_velocity", "best_of_k")
@@ -59,7 +67,8 @@ def scorer_logits(scorer: Scorer, cands: CandidateSet, batch_size: int = 128) ->
     out = []
     for start in range(0, len(cands), batch_size):
         idx = np.arange(start, min(len(cands), start + batch_size))
-        out.append(scorer(cands.inputs(idx), torch.as_tensor(cands.candidates[idx])).numpy())
+        xi = torch.as_tensor(cands.candidates[idx])
+        out.append(selector_logits(scorer, cands.inputs(idx), xi, cands.history_batch(idx)).numpy())
     return np.concatenate(out)
 
 
@@ -73,6 +82,7 @@ def scene_hlp(cands: CandidateSet, scorer: Scorer, J: np.ndarray) -> dict:
     ranks = {"scorer": -scorer_logits(scorer, cands), "cost": J}  # (S, K) each, lower is better
     picks = {name: free_first(rank, cands.free)[:, 0] for name, rank in ranks.items()}  # the planners' rule
     rows = np.arange(len(cands))
+    top = ranks["scorer"].argmin(axis=1)  # (S,) without the rule
     constant = cands.observation["velocity"][:, None, :] * DEFAULT_BASIS.times[:, None]  # (S, N, 2)
     return {
         "samples": len(cands),
@@ -80,6 +90,7 @@ def scene_hlp(cands: CandidateSet, scorer: Scorer, J: np.ndarray) -> dict:
         "cost": float(dist[rows, picks["cost"]].mean()),
         "constant_velocity": float((mean_waypoint_distance(constant, cands.future) / cands.scale).mean()),
         "best_of_k": float(dist.min(axis=1).mean()),
+        "scorer_without_rule": float(dist[rows, top].mean()),
     }
 
 
@@ -121,7 +132,13 @@ def hlp(
     scenes = list(dict.fromkeys(cands.scene.tolist()))  # in file order
     J, cands.free = cost_and_free(cands, candidates.planner.cost_function())  # the planner's cost and safety
     table = {}
+
+    def with_history(config) -> None:  # the past, for a scorer that sees it (read from the files: cheap)
+        if config.history:
+            attach_history(cands, tuple(human), candidates, config.past_times)
+
     if leave_one_out:
+        with_history(train.model)
         if len(scenes) < 2:
             raise ConfigError(f"leave-one-out needs files of at least two scenes, got only {scenes}")
         for scene in scenes:
@@ -138,6 +155,7 @@ def hlp(
                                   ("" if checkpoint else " (the package ships none yet)") +
                                   "; train one with `crowdfm train-scorer`, or use --leave-one-out")
         scorer = load_scorer(directory)
+        with_history(scorer.config)
         for scene in scenes:
             rows = cands.scene == scene
             table[scene] = scene_hlp(cands.subset(rows), scorer, J[rows])

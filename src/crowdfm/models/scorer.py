@@ -12,7 +12,10 @@ Architecture:
                          -> mean pool -> MLP -> one token per candidate (B, K, D)
     context encoder    : `crowdfm.models.encoders.ContextEncoder`, the flow model's (static, dynamic, goal and,
                          if enabled, velocity tokens) -> (B, T, D_ctx), projected to D when the widths differ
+    history (optional) : with `history`, two more context tokens (`HistoryEncoder`): the ego's own recent path (its
+                         odometry; for a person, their own past) and its neighbours' recent paths, pooled
     modality types     : a learned embedding added per token kind: traj, static, dynamic, goal (, velocity)
+                         (, ego past, peds past)
     fusion             : Transformer encoder (8 heads, 4 layers) over [K trajectory tokens, T context tokens]
     head               : MLP on each trajectory output token -> one logit per candidate
 
@@ -26,6 +29,7 @@ and the raw inputs with its input statistics before the context encoder. To borr
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -67,10 +71,17 @@ class ScorerConfig:
     path of the ego (4 input channels instead of 2): how far each candidate departs from keeping one's pace"""
     horizon: float = 5.0
     """the candidates' horizon T, s (for the constant-velocity path's coefficients)"""
+    history: bool = False
+    """also see the recent past (`HistoryEncoder`): the score then needs a `history` batch (`HISTORY_SHAPES`)"""
+    past_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5)
+    """seconds before the present of the history's positions (`crowdfm.data.human.PAST_TIMES`)"""
 
     def __post_init__(self):
         if isinstance(self.encoder, dict):
             self.encoder = EncoderConfig(**self.encoder)
+        self.past_times = tuple(float(t) for t in self.past_times)
+        if not self.past_times or not all(math.isfinite(t) and t > 0 for t in self.past_times):
+            raise ConfigError(f"ScorerConfig.past_times must be positive finite seconds, got {self.past_times!r}")
         for name in ("num_coeffs", "d_model", "traj_channels", "traj_layers", "num_heads", "num_layers", "ff_mult"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
@@ -106,6 +117,66 @@ class TrajectoryEncoder(nn.Module):
         return self.head(features.mean(dim=-1)).unflatten(0, xi.shape[:2])  # (B, K, D)
 
 
+HISTORY_SHAPES = {"past": "(B, H, 2)", "past_mask": "(B, H)", "peds_past": "(B, M, H, 2)", "peds_past_mask": "(B, M, H)"}
+"""the history batch: the ego's positions at `past_times` ago and those of the rows of `inputs["peds"]`, metres, the
+present ego frame, with masks (True = known); H = len(past_times), M the observation's pedestrian slots"""
+PAST_LENGTH = 2.5
+"""m, the length that scales past positions (about 2.5 s of walking at 1 m/s)"""
+PED_LENGTH = 5.0
+"""m, the length that scales the pedestrians' present positions in the history encoder"""
+
+
+class HistoryEncoder(nn.Module):
+    """The recent past -> two tokens (B, 2, D): the ego's own path, and its neighbours' (mean over real rows).
+
+    Each past position p(t) enters as p / PAST_LENGTH, its departure from constant velocity p + v t (where it
+    would be had it kept today's velocity v: what the present observation cannot tell), and its mask; unknown
+    positions enter as zeros. A pedestrian's past is taken relative to where it is now, beside its present
+    position and velocity."""
+
+    def __init__(self, config: ScorerConfig):
+        super().__init__()
+        h, d = len(config.past_times), config.d_model
+        self.register_buffer("times", torch.tensor(config.past_times), persistent=False)  # (H,)
+        self.ego = mlp([5 * h, d, d])
+        self.peds = mlp([4 + 5 * h, d, d])
+
+    def _features(self, past: torch.Tensor, mask: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+        """past (..., H, 2) relative to the present position, mask (..., H), velocity (..., 2) -> (..., 5 H)."""
+        departure = past + velocity[..., None, :] * self.times[:, None]  # (..., H, 2)
+        f = torch.cat([past / PAST_LENGTH, departure, mask[..., None].to(past.dtype)], dim=-1)  # (..., H, 5)
+        return torch.where(mask[..., None], f, 0.0).flatten(-2)
+
+    def forward(self, history: dict[str, torch.Tensor], velocity: torch.Tensor, peds: torch.Tensor,
+                peds_mask: torch.Tensor) -> torch.Tensor:
+        """history (`HISTORY_SHAPES`), velocity (B, 2), peds (B, M, 4), peds_mask (B, M) -> (B, 2, D)."""
+        ego = self.ego(self._features(history["past"], history["past_mask"], velocity))  # (B, D)
+        rel = history["peds_past"] - peds[..., None, :2]  # (B, M, H, 2)
+        mask = history["peds_past_mask"] & peds_mask[..., None]  # (B, M, H)
+        rows = self.peds(torch.cat([peds[..., :2] / PED_LENGTH, peds[..., 2:],
+                                    self._features(rel, mask, peds[..., 2:])], dim=-1))  # (B, M, D)
+        weight = peds_mask.to(rows.dtype)[..., None]  # (B, M, 1)
+        pooled = (rows * weight).sum(dim=1) / weight.sum(dim=1).clamp(min=1.0)  # (B, D), zero with no pedestrian
+        return torch.stack([ego, pooled], dim=1)
+
+
+def check_history(history: dict[str, torch.Tensor] | None, b: int, h: int, m: int) -> None:
+    """Raise CrowdFMError unless `history` holds the `HISTORY_SHAPES` arrays for B = b, H = h, M = m."""
+    if history is None:
+        raise CrowdFMError("this scorer was built with history=True: pass the history batch "
+                           f"({', '.join(f'{k} {v}' for k, v in HISTORY_SHAPES.items())})")
+    want = {"past": (b, h, 2), "past_mask": (b, h), "peds_past": (b, m, h, 2), "peds_past_mask": (b, m, h)}
+    for key, shape in want.items():
+        if key not in history:
+            raise CrowdFMError(f"history is missing {key!r} (has {sorted(history)})")
+        if tuple(history[key].shape) != shape:
+            raise CrowdFMError(f"history[{key!r}] must have shape {shape}, got {tuple(history[key].shape)}")
+        if key.endswith("mask") and history[key].dtype != torch.bool:
+            raise CrowdFMError(f"history[{key!r}] must be bool, got {history[key].dtype}")
+        if not key.endswith("mask") and not bool(torch.isfinite(history[key]).all()):
+            raise CrowdFMError(f"history[{key!r}] holds non-finite values")
+
+
 class Scorer(nn.Module):
     """Candidates + observation -> one logit per candidate (see the module docstring)."""
 
@@ -117,21 +188,29 @@ class Scorer(nn.Module):
         self.encoder = ContextEncoder(cfg.encoder)
         self.context_proj = nn.Identity() if cfg.encoder.d_model == d else nn.Linear(cfg.encoder.d_model, d)
         self.trajectory = TrajectoryEncoder(cfg)
-        # row 0: trajectory tokens; rows 1..T: the context tokens in the encoder's order
-        self.modality = nn.Parameter(0.02 * torch.randn(1 + cfg.encoder.num_tokens, d))
+        self.history = HistoryEncoder(cfg) if cfg.history else None
+        # row 0: trajectory tokens; rows 1..T: the context tokens in the encoder's order (then the 2 history tokens)
+        self.modality = nn.Parameter(0.02 * torch.randn(1 + cfg.encoder.num_tokens + 2 * cfg.history, d))
         self.fusion = transformer(d, cfg.num_heads, cfg.num_layers, cfg.ff_mult, cfg.dropout)
         self.head = mlp([d, d, 1])
 
-    def encode(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Raw input batch (`crowdfm.models.inputs`) -> context tokens (B, T, D_ctx); normalises the inputs."""
+    def encode(self, inputs: dict[str, torch.Tensor], history: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Raw input batch (`crowdfm.models.inputs`) -> context tokens (B, T, D) (T counts the history tokens
+        when `config.history`; then `history` is required, `HISTORY_SHAPES`); normalises the inputs."""
         tokens, _ = self.encoder(self.normalizer.normalize_inputs(inputs))
-        return tokens
+        tokens = self.context_proj(tokens)  # (B, T_enc, D)
+        if self.history is None:
+            return tokens
+        b, m = inputs["peds"].shape[:2]
+        check_history(history, b, len(self.config.past_times), m)
+        past = self.history(history, inputs["velocity"], inputs["peds"], inputs["peds_mask"])  # (B, 2, D)
+        return torch.cat([tokens, past], dim=1)
 
     def score(self, candidates: torch.Tensor, context: torch.Tensor, candidates_mask: torch.Tensor | None = None,
               velocity: torch.Tensor | None = None) -> torch.Tensor:
-        """candidates (B, K, 2, n+1) metres, ego frame; context tokens (B, T, D_ctx); candidates_mask (B, K) bool
-        (True = real); velocity (B, 2) the ego's, m/s (needed when `relative_to_velocity`) -> logits (B, K),
-        -inf where masked."""
+        """candidates (B, K, 2, n+1) metres, ego frame; context tokens (B, T, D) from `encode`; candidates_mask
+        (B, K) bool (True = real); velocity (B, 2) the ego's, m/s (needed when `relative_to_velocity`) -> logits
+        (B, K), -inf where masked."""
         b, k = candidates.shape[:2]
         if candidates.shape[2:] != (2, self.config.num_coeffs):
             raise CrowdFMError(f"candidates must have shape (B, K, 2, {self.config.num_coeffs}), got {tuple(candidates.shape)}")
@@ -154,7 +233,7 @@ class Scorer(nn.Module):
             cv = constant_velocity_xi(velocity.to(xi.dtype), self.config.num_coeffs, self.config.horizon)  # (B, 2, n+1)
             z = torch.cat([z, z - self.normalizer.normalize_xi(cv[:, None])], dim=2)  # (B, K, 4, n+1): (xi - cv) / std
         traj = self.trajectory(z) + self.modality[0]  # (B, K, D)
-        ctx = self.context_proj(context) + self.modality[1:]  # (B, T, D)
+        ctx = context + self.modality[1:]  # (B, T, D)
         ignore = torch.cat([~candidates_mask, torch.zeros(b, ctx.shape[1], dtype=torch.bool, device=ctx.device)], 1)
         ignore = None if bool(candidates_mask.all()) else ignore  # no padding: let torch take its fused path
         out = self.fusion(torch.cat([traj, ctx], dim=1), src_key_padding_mask=ignore)  # (B, K+T, D)
@@ -162,9 +241,11 @@ class Scorer(nn.Module):
         return logits.masked_fill(~candidates_mask, float("-inf"))
 
     def forward(self, inputs: dict[str, torch.Tensor], candidates: torch.Tensor,
-                candidates_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Raw input batch, candidates (B, K, 2, n+1), mask (B, K) -> logits (B, K)."""
-        return self.score(candidates, self.encode(inputs), candidates_mask, inputs["velocity"])
+                candidates_mask: torch.Tensor | None = None,
+                history: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Raw input batch, candidates (B, K, 2, n+1), mask (B, K) (, history: `HISTORY_SHAPES`, with
+        `config.history`) -> logits (B, K)."""
+        return self.score(candidates, self.encode(inputs, history), candidates_mask, inputs["velocity"])
 
 
 def constant_velocity_xi(velocity: torch.Tensor, num_coeffs: int, horizon: float) -> torch.Tensor:

@@ -83,6 +83,9 @@ class CrowdFMConfig:
     """collision-cost guidance (scale 0 turns it off)"""
     project: bool = True
     """refine the samples with the PRIEST projection"""
+    keep_going: bool = False
+    """make the last of the K candidates the constant-velocity path (the robot keeps its present velocity over
+    the horizon) instead of a flow sample; it is projected and selected like the others"""
     selector: str = "cost"
     """"cost" (the cost function J, collision-free first) or "scorer" (the learned scorer, collision-free first)"""
     scorer_checkpoint: str | None = None
@@ -111,7 +114,7 @@ class CrowdFMConfig:
                           ("safety", SafetyModel), ("robot", RobotSpec)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"CrowdFMConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
-        for name in ("project", "freeze"):
+        for name in ("project", "freeze", "keep_going"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"CrowdFMConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.split > self.num_samples:
@@ -205,6 +208,8 @@ class CrowdFMPlanner:
                           guide_at=cfg.guidance.at)[0]
 
         xi = torch.cat(self._parts(flow, noise.chunk(cfg.split)))  # (K, 2, n+1) ego frame, metres
+        if cfg.keep_going:
+            xi[-1] = torch.as_tensor(DEFAULT_BASIS.straight_line(np.zeros(2), obs.velocity), dtype=xi.dtype)  # v t
         timings["flow"] = _ms(t0)
 
         t0 = time.perf_counter()

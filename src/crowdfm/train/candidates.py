@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from crowdfm.data.human import HumanConfig, human_samples
+from crowdfm.data.human import PAST_TIMES, HumanConfig, human_samples, sample_history
 from crowdfm.errors import CheckpointError, ConfigError, DataError
 from crowdfm.io import atomic_write, file_sha256
 from crowdfm.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_model
@@ -64,11 +64,13 @@ CACHE_VERSION = 3
 HUMAN = HumanConfig()
 """how human samples are made (the data module's defaults)"""
 OBS_KEYS = tuple(f.name for f in fields(Observation))
+HISTORY_KEYS = ("past", "past_mask", "peds_past", "peds_past_mask")
+"""`CandidateSet.history`'s arrays: (S, H, 2), (S, H), (S, M, H, 2), (S, M, H) at `crowdfm.data.human.PAST_TIMES`"""
 _ROW_KEYS = ("future", "speed", "scale", "candidates", "residual", "ped_id", "frame", "source", "scene")
 NOT_CANDIDATES = ("checkpoint", "selector", "scorer_checkpoint", "cost", "freeze")
 """the planner settings that do not change the candidates (left out of the cache key; `freeze` changes them by
 float rounding at most)"""
-KEYED_IF_CHANGED = {"solver": "euler", "schedule": "uniform"}
+KEYED_IF_CHANGED = {"solver": "euler", "schedule": "uniform", "keep_going": False}
 """planner settings added after caches were made: in the key only when not at these defaults, so that the keys
 of existing caches (made with the defaults) stay valid"""
 
@@ -152,6 +154,9 @@ class CandidateSet:
     free: np.ndarray | None = None
     """(S, K) bool the collision-free candidates (`cost_and_free`; `crowdfm.planning.selection.choosable` applies
     the planners' rule to them); not cached: None until set"""
+    history: dict[str, np.ndarray] | None = None
+    """the recent past (`HISTORY_KEYS`: the person's own path and their neighbours', scaled world, ego frame; see
+    `crowdfm.data.human.sample_history`); not cached: None until `attach_history`"""
 
     def __len__(self) -> int:
         return len(self.future)
@@ -159,7 +164,8 @@ class CandidateSet:
     def subset(self, idx: np.ndarray) -> "CandidateSet":
         """The samples `idx` (indices or a boolean mask)."""
         return CandidateSet({k: v[idx] for k, v in self.observation.items()}, **{k: getattr(self, k)[idx] for k in _ROW_KEYS},
-                            free=None if self.free is None else self.free[idx])
+                            free=None if self.free is None else self.free[idx],
+                            history=None if self.history is None else {k: v[idx] for k, v in self.history.items()})
 
     @classmethod
     def concat(cls, sets: list["CandidateSet"]) -> "CandidateSet":
@@ -167,7 +173,10 @@ class CandidateSet:
             raise DataError("no human samples to concatenate")
         obs = {k: np.concatenate([s.observation[k] for s in sets]) for k in OBS_KEYS}
         free = None if any(s.free is None for s in sets) else np.concatenate([s.free for s in sets])
-        return cls(obs, **{k: np.concatenate([getattr(s, k) for s in sets]) for k in _ROW_KEYS}, free=free)
+        history = (None if any(s.history is None for s in sets) else
+                   {k: np.concatenate([s.history[k] for s in sets]) for k in HISTORY_KEYS})
+        return cls(obs, **{k: np.concatenate([getattr(s, k) for s in sets]) for k in _ROW_KEYS}, free=free,
+                   history=history)
 
     def mirrored(self) -> "CandidateSet":
         """The same samples reflected across each ego x axis (y -> -y): observation, future and candidates."""
@@ -175,7 +184,9 @@ class CandidateSet:
         rows = {k: getattr(self, k) for k in _ROW_KEYS}
         rows["future"] = self.future * np.array([1, -1], np.float32)  # (S, N, 2)
         rows["candidates"] = self.candidates * np.array([1, -1], np.float32)[:, None]  # (S, K, 2, n+1)
-        return CandidateSet(obs, **rows, free=self.free)  # a reflection keeps every clearance
+        history = None if self.history is None else {
+            k: v * np.array([1, -1], np.float32) if k in ("past", "peds_past") else v for k, v in self.history.items()}
+        return CandidateSet(obs, **rows, free=self.free, history=history)  # a reflection keeps every clearance
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Flat dict for npz storage (observation fields prefixed `obs_`)."""
@@ -188,6 +199,13 @@ class CandidateSet:
     def inputs(self, idx: np.ndarray | slice = slice(None)) -> dict[str, torch.Tensor]:
         """The model input batch of the samples `idx`."""
         return inputs_from_dict({k: v[idx] for k, v in self.observation.items()})
+
+    def history_batch(self, idx: np.ndarray | slice = slice(None)) -> dict[str, torch.Tensor] | None:
+        """The scorer's history batch (`crowdfm.models.scorer.HISTORY_SHAPES`) of the samples `idx`; None when no
+        history is attached."""
+        if self.history is None:
+            return None
+        return {k: torch.as_tensor(v[idx]) for k, v in self.history.items()}
 
     def observation_at(self, i: int) -> Observation:
         return Observation.from_dict({k: v[i] for k, v in self.observation.items()})
@@ -310,6 +328,32 @@ def load_candidates(human: tuple[str, ...], flow: FlowModel, fingerprint: str, c
     if not sets:
         raise DataError(f"no human samples in {list(human)} at stride {config.stride} and min_speed {config.min_speed}")
     return CandidateSet.concat(sets)
+
+
+def attach_history(cands: CandidateSet, human: tuple[str, ...], config: CandidateConfig,
+                   times: tuple[float, ...] = PAST_TIMES) -> CandidateSet:
+    """Set `cands.history` from the tracks of the files `human` (those `cands` was made from, with `config`'s
+    stride and minimum speed): every sample's past `times` seconds ago (`crowdfm.data.human.sample_history`),
+    in its scaled world.
+    Read from the files, not cached (cheap next to the candidates); raises DataError when a sample has no match."""
+    by_key = {}
+    for path in human:
+        h = sample_history(path, config.stride, config.min_speed, replace(HUMAN, scan=False), tuple(times))
+        for i, key in enumerate(zip(h["ped_id"].tolist(), h["frame"].tolist())):
+            by_key[(Path(path).stem, *key)] = (h, i)
+    rows = []
+    for source, pid, frame in zip(cands.source.tolist(), cands.ped_id.tolist(), cands.frame.tolist()):
+        if (source, pid, frame) not in by_key:
+            raise DataError(f"no history for sample (file {source}, pedestrian {pid}, frame {frame}) in {list(human)}")
+        rows.append(by_key[(source, pid, frame)])
+    scale = cands.scale.astype(np.float32)
+    history = {}
+    for k in HISTORY_KEYS:
+        stacked = np.stack([h[k][i] for h, i in rows]) if rows else np.zeros((0,))
+        lengths = k in ("past", "peds_past")
+        history[k] = (stacked * scale.reshape(-1, *[1] * (stacked.ndim - 1))).astype(np.float32) if lengths else stacked
+    cands.history = history
+    return cands
 
 
 # ---------------------------------------------------------------------------------------------- selection

@@ -41,7 +41,14 @@ from crowdfm.models.scorer import Scorer, ScorerConfig, path_distance, scorer_lo
 from crowdfm.models.scorer_checkpoint import save_scorer
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.selection import choosable
-from crowdfm.train.candidates import CandidateConfig, CandidateSet, cost_and_free, load_candidates, load_flow
+from crowdfm.train.candidates import (
+    CandidateConfig,
+    CandidateSet,
+    attach_history,
+    cost_and_free,
+    load_candidates,
+    load_flow,
+)
 from crowdfm.train.optim import OptimizerConfig, make_optimizer, restore_training, training_state
 from crowdfm.train.plots import plot_scorer_history
 from crowdfm.trajectory import DEFAULT_BASIS
@@ -111,12 +118,18 @@ class TrainScorerResult:
 
 
 def _batch(cands: CandidateSet, idx, choose_free: bool = False) -> tuple[dict, torch.Tensor, torch.Tensor,
-                                                                         torch.Tensor, torch.Tensor | None]:
-    """inputs, candidates (B, K, 2, n+1), residual (B, K), future (B, N, 2) of the samples idx, and the mask
-    (B, K) of the candidates the loss chooses among (None: all)."""
+                                                                         torch.Tensor, torch.Tensor | None, dict | None]:
+    """inputs, candidates (B, K, 2, n+1), residual (B, K), future (B, N, 2) of the samples idx, the mask
+    (B, K) of the candidates the loss chooses among (None: all) and the history batch (None: not attached)."""
     mask = torch.as_tensor(choosable(cands.free[idx])) if choose_free else None
     return (cands.inputs(idx), torch.as_tensor(cands.candidates[idx]), torch.as_tensor(cands.residual[idx]),
-            torch.as_tensor(cands.future[idx]), mask)
+            torch.as_tensor(cands.future[idx]), mask, cands.history_batch(idx))
+
+
+def selector_logits(scorer: nn.Module, inputs: dict, candidates: torch.Tensor, past: dict | None) -> torch.Tensor:
+    """The logits (B, K) of a selector on candidates (B, K, 2, n+1), given the history batch `past` only when
+    there is one (a scorer without history, or any other selector module, takes (inputs, candidates))."""
+    return scorer(inputs, candidates) if past is None else scorer(inputs, candidates, None, past)
 
 
 def _loss(logits: torch.Tensor, paths: torch.Tensor, residual: torch.Tensor, future: torch.Tensor,
@@ -138,8 +151,8 @@ def evaluate(scorer: Scorer, cands: CandidateSet, lam: float, batch_size: int = 
     sums = {"loss": 0.0, "accuracy": 0.0, "hlp": 0.0, "best_of_k": 0.0}
     for start in range(0, len(cands), batch_size):
         idx = np.arange(start, min(len(cands), start + batch_size))
-        inputs, xi, residual, future, mask = _batch(cands, idx, choose_free)
-        logits = scorer(inputs, xi)  # (B, K)
+        inputs, xi, residual, future, mask, past = _batch(cands, idx, choose_free)
+        logits = selector_logits(scorer, inputs, xi, past)  # (B, K)
         paths = DEFAULT_BASIS.positions_torch(xi)  # (B, K, N, 2)
         sums["loss"] += float(_loss(logits, paths, residual, future, mask, lam, temperature)) * len(idx)
         dist = path_distance(paths, future, mask) / torch.as_tensor(cands.scale[idx])[:, None]  # (B, K) metres
@@ -181,6 +194,8 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
     meta = {**(meta or {}), "training": training}  # the settings that made it, beside the architecture
     if config.choose_free and (train.free is None or (val is not None and val.free is None)):
         raise ConfigError("choose_free needs the candidate sets' `free` masks (set them from `cost_and_free`)")
+    if config.model.history and (train.history is None or (val is not None and val.history is None)):
+        raise ConfigError("model.history needs the candidate sets' history (`crowdfm.train.candidates.attach_history`)")
     if config.mirror:
         train = CandidateSet.concat([train, train.mirrored()])
     with torch.random.fork_rng(devices=[]):  # seeded weights and dropout; the global RNG state is left alone
@@ -210,10 +225,10 @@ def fit_scorer(train: CandidateSet, val: CandidateSet | None, out: str | os.Path
         bar = tqdm(total=config.steps, initial=step, disable=not progress, desc="train-scorer", dynamic_ncols=True)
         while step < config.steps:
             scorer.train()
-            inputs, xi, residual, future, mask = _batch(train, rng.integers(0, len(train), config.batch_size),
-                                                        config.choose_free)
-            loss = _loss(scorer(inputs, xi), DEFAULT_BASIS.positions_torch(xi), residual, future, mask, config.lam,
-                         config.label_temperature)
+            inputs, xi, residual, future, mask, past = _batch(
+                train, rng.integers(0, len(train), config.batch_size), config.choose_free)
+            loss = _loss(selector_logits(scorer, inputs, xi, past), DEFAULT_BASIS.positions_torch(xi), residual, future,
+                         mask, config.lam, config.label_temperature)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(trained, config.optim.grad_clip)
@@ -267,6 +282,8 @@ def train_scorer(
         raise ConfigError(f"exclude_scene={exclude_scene!r} leaves none of the human files {list(human)}")
     flow_model, fingerprint = load_flow(flow)
     cands = load_candidates(files, flow_model, fingerprint, candidates, cache or Path(out) / "cache", progress)
+    if train.model.history:
+        attach_history(cands, files, candidates, train.model.past_times)
     if train.choose_free:
         cands.free = cost_and_free(cands, candidates.planner.cost_function())[1]
     train_set, val_set = cands.split_by_person(train.val_fraction)
