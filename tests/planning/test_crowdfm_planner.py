@@ -2,6 +2,8 @@
 random-init flow model whose normaliser is fitted to straight-line trajectories (samples look like paths in
 metres, so collisions, guidance and projection act as they do with trained weights)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -335,5 +337,8 @@ def test_keep_going_makes_the_last_candidate_the_constant_velocity_path(checkpoi
     torch.testing.assert_close(kept[:-1], plain[:-1])  # the same noise: the other K - 1 samples unchanged
     projected, residual, _ = planner("crowdfm-cost", checkpoint, keep_going=True).candidates(obs)
     assert projected.shape == (K, 2, 11) and torch.isfinite(projected).all() and residual.shape == (K,)
+    standing = replace(obs, velocity=np.zeros(2, np.float32))
+    torch.testing.assert_close(planner("cfm-noguide", checkpoint, keep_going=True).candidates(standing)[0],
+                               planner("cfm-noguide", checkpoint).candidates(standing)[0])  # standing: no such candidate
     with pytest.raises(Exception, match="keep_going"):
         CrowdFMConfig(keep_going="yes")

@@ -56,6 +56,9 @@ MAX_SPLIT = 8
 
 SHIPPED_FLOW = WEIGHTS_DIR / "flow"
 SHIPPED_SCORER = WEIGHTS_DIR / "scorer"
+KEEP_GOING_MIN_SPEED = 0.2
+"""m/s: below it `keep_going` adds no constant-velocity candidate (`crowdfm.data.human.HumanConfig.stationary_speed`:
+people slower than this count as standing)"""
 
 
 @dataclass(frozen=True)
@@ -85,7 +88,10 @@ class CrowdFMConfig:
     """refine the samples with the PRIEST projection"""
     keep_going: bool = False
     """make the last of the K candidates the constant-velocity path (the robot keeps its present velocity over
-    the horizon) instead of a flow sample; it is projected and selected like the others"""
+    the horizon) instead of a flow sample, when the robot moves at KEEP_GOING_MIN_SPEED or more (standing, that
+    path is standing still, which the selection's stop option already is; offered to a standing robot, the
+    scorer trained on walking people chose it every cycle and the robot never left its start); it is projected
+    and selected like the others"""
     selector: str = "cost"
     """"cost" (the cost function J, collision-free first) or "scorer" (the learned scorer, collision-free first)"""
     scorer_checkpoint: str | None = None
@@ -208,7 +214,7 @@ class CrowdFMPlanner:
                           guide_at=cfg.guidance.at)[0]
 
         xi = torch.cat(self._parts(flow, noise.chunk(cfg.split)))  # (K, 2, n+1) ego frame, metres
-        if cfg.keep_going:
+        if cfg.keep_going and float(np.linalg.norm(obs.velocity)) >= KEEP_GOING_MIN_SPEED:
             xi[-1] = torch.as_tensor(DEFAULT_BASIS.straight_line(np.zeros(2), obs.velocity), dtype=xi.dtype)  # v t
         timings["flow"] = _ms(t0)
 
