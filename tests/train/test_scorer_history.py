@@ -187,3 +187,18 @@ def test_the_past_tells_which_way_a_turning_person_goes(tmp_path, history):
         assert accuracy > 0.95
     else:
         assert accuracy < 0.7  # the same observation for both sides: chance, 0.5
+
+
+def test_the_cache_key_follows_keep_going_and_its_speed(monkeypatch, tmp_path):
+    """Caches made before keep_going existed keep their keys; keep_going, and the speed below which it adds no
+    candidate, give new ones (never stale candidates)."""
+    from crowdfm.planning.crowdfm_planner import CrowdFMConfig
+    from crowdfm.train import candidates as module
+
+    path = write_tracks(tmp_path / "walk.txt", {1: (np.arange(0, 100, 10), np.c_[np.arange(10.0), np.zeros(10)])})
+    plain = module._cache_key(path, "f", CandidateConfig())
+    assert "keep_going" not in CandidateConfig().key_settings()["planner"]
+    keep = module._cache_key(path, "f", CandidateConfig(planner=CrowdFMConfig(keep_going=True)))
+    monkeypatch.setattr(module, "KEEP_GOING_MIN_SPEED", 0.3)
+    slower = module._cache_key(path, "f", CandidateConfig(planner=CrowdFMConfig(keep_going=True)))
+    assert len({plain, keep, slower}) == 3

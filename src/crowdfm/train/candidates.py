@@ -54,7 +54,7 @@ from crowdfm.models.flow import FlowModel
 from crowdfm.models.inputs import inputs_from_dict
 from crowdfm.observation import MIRROR_SIGNS, Observation
 from crowdfm.paths import WEIGHTS_DIR
-from crowdfm.planning.crowdfm_planner import CrowdFMConfig, CrowdFMPlanner
+from crowdfm.planning.crowdfm_planner import KEEP_GOING_MIN_SPEED, CrowdFMConfig, CrowdFMPlanner
 from crowdfm.planning.selection import CostFunction
 
 CHUNK = 128
@@ -123,6 +123,8 @@ class CandidateConfig:
         settings = asdict(self)
         settings["planner"] = {k: v for k, v in settings["planner"].items() if k not in NOT_CANDIDATES
                                and not (k in KEYED_IF_CHANGED and v == KEYED_IF_CHANGED[k])}
+        if self.planner.keep_going:  # the speed below which it adds no candidate changes the candidates too
+            settings["planner"]["keep_going_min_speed"] = KEEP_GOING_MIN_SPEED
         return settings
 
 
