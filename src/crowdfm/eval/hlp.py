@@ -45,14 +45,7 @@ from crowdfm.models.scorer import Scorer
 from crowdfm.models.scorer_checkpoint import load_scorer
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.selection import free_first
-from crowdfm.train.candidates import (
-    CandidateConfig,
-    CandidateSet,
-    attach_history,
-    cost_and_free,
-    load_candidates,
-    load_flow,
-)
+from crowdfm.train.candidates import CandidateConfig, CandidateSet, attach_history, cost_and_free, load_candidates, load_flow
 from crowdfm.train.scorer import TrainScorerConfig, fit_scorer, selector_logits
 from crowdfm.trajectory import DEFAULT_BASIS, mean_waypoint_distance
 
