@@ -24,6 +24,8 @@ EPISODE_KEYS = ["episode", "seed", "outcome", "time", "path_length", "mean_speed
 def test_parse_overrides():
     assert parse_overrides(("k=64", "w=0.5", "flag=True", "name=cfm_small", "pair=(1, 2)", "steer.turn_time=1")) == {
         "k": 64, "w": 0.5, "flag": True, "name": "cfm_small", "pair": (1, 2), "steer.turn_time": 1}
+    assert parse_overrides(("a=true", "b=FALSE", "c=null", "d=None", "e=truth", "f='true'")) == {
+        "a": True, "b": False, "c": None, "d": None, "e": "truth", "f": "true"}
     for bad in ("k", "=3", "a b=1", "a..b=1"):
         with pytest.raises(ConfigError, match="KEY=VALUE"):
             parse_overrides((bad,))

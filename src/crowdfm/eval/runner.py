@@ -246,12 +246,17 @@ def _replace_fields(config, overrides: dict, prefix: str = ""):
 
 
 def parse_overrides(items: tuple[str, ...]) -> dict:
-    """KEY=VALUE strings -> {KEY: value}; values are Python literals (64, 0.5, True, 'x') or else plain strings."""
+    """KEY=VALUE strings -> {KEY: value}; values are Python literals (64, 0.5, True, 'x'), the shell's spellings
+    true / false / null / none in any case (bool, None), or else plain strings."""
+    words = {"true": True, "false": False, "null": None, "none": None}
     out = {}
     for item in items:
         key, sep, text = item.partition("=")
         if not sep or not all(part.isidentifier() for part in key.split(".")):
             raise ConfigError(f"planner_config entries must be KEY=VALUE, got {item!r}")
+        if text.strip().lower() in words:
+            out[key] = words[text.strip().lower()]
+            continue
         try:
             out[key] = ast.literal_eval(text)
         except (ValueError, SyntaxError):
