@@ -125,3 +125,15 @@ def test_the_runner_drives_drl_vo_at_20_hz_with_raw_sensors(policy, monkeypatch)
     trace = simulate_episode(spec.build_world(), planner, 0)
     assert np.allclose(np.diff(trace.plan_t), 0.05)
     assert len(seen) == len(trace.plan_t) and seen[0].ranges.shape == (1080,)
+
+
+def test_the_shipped_policy_drives_through_the_empty_corridor():
+    """The shipped policy's skill, not only its protocol: the corridor without people, DRL-VO's sampled actions."""
+    from crowdfm.eval.runner import RunSpec, build_planner, simulate_episode
+    from crowdfm.planning.drl_vo import shipped_weights
+
+    assert (shipped_weights() / "model.safetensors").is_file() and (shipped_weights() / "config.json").is_file()
+    spec = RunSpec(planner="drl-vo", planner_config={}, scenario="corridor", scenario_dir=None, agents=0, start=None,
+                   goal=None, time_limit=40.0, seed=0)
+    trace = simulate_episode(spec.build_world(), build_planner("drl-vo", {}), 0)
+    assert trace.outcome == "success"
