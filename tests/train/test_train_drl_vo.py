@@ -54,3 +54,53 @@ def test_a_damaged_train_json_is_a_one_line_error(tmp_path):
     (tmp_path / "train.json").write_text("{not json")
     with pytest.raises(DataError, match="train.json"):
         train_drl_vo(str(tmp_path), steps=16, **TINY)
+
+
+def test_ctrl_c_on_a_run_with_env_workers_is_a_one_line_stop(tmp_path):
+    """A terminal's Ctrl-C is SIGINT to the whole process group, the env workers included: the run stops with the
+    CLI's one line and status 130, no traceback (the workers ignore SIGINT; the main process closes them)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "crowdfm.cli", "train-drl-vo", "--out", str(out), "--steps", "100000", "--envs", "2",
+           "--scenario", "plaza", "--agents", "2", "--n-steps", "16", "--batch-size", "8", "--epochs", "1",
+           "--checkpoint-every", "32", "--curve-every", "32", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not (out / "checkpoint.zip").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)  # the workers are up and stepping once a checkpoint was written
+    assert proc.poll() is None, proc.communicate()
+    time.sleep(2.0)  # well into the rollouts, where a step is in flight most of the time
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("train-drl-vo hung after Ctrl-C (closing the env workers)")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+
+
+def test_stopping_the_workers_does_not_wait_for_a_step_half_answered():
+    """The case that hung SB3's close(): a step in flight, one worker's answer already read (Ctrl-C between two
+    recv calls). `_stop_workers` ends both workers at once."""
+    import threading
+
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import SubprocVecEnv, VecMonitor
+
+    from crowdfm.train.drl_vo import _stop_workers
+
+    vec = VecMonitor(SubprocVecEnv([lambda: gym.make("CartPole-v1")] * 2, start_method="fork"))
+    vec.reset()
+    inner = vec.venv
+    inner.step_async([0, 1])
+    inner.remotes[0].recv()  # one answer read; inner.waiting stays True
+    done = threading.Event()
+    threading.Thread(target=lambda: (_stop_workers(vec), done.set()), daemon=True).start()
+    assert done.wait(20), "_stop_workers waited for an answer already read"
+    assert inner.closed and not any(p.is_alive() for p in inner.processes)

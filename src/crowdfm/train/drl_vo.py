@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import time
 from pathlib import Path
 from typing import Literal
@@ -99,11 +100,13 @@ def policy_kwargs(extractor: str) -> dict:
             "net_arch": {"pi": list(net.pi), "vf": list(net.vf)}}
 
 
-def _make_env(scenario: str, agents: int, max_speed: float, torch_threads: int):
+def _make_env(scenario: str, agents: int, max_speed: float, torch_threads: int, worker: bool = False):
     def build():
         from crowdfm.threads import set_torch_threads
         from crowdfm.train.drl_vo_env import DrlVoEnv
 
+        if worker:  # Ctrl-C reaches the whole process group: the main process stops the workers, they do not die mid-step
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         set_torch_threads(torch_threads)  # the env's safety check runs small torch ops
         return DrlVoEnv(scenario=scenario, agents=agents, max_speed=max_speed)
 
@@ -114,9 +117,27 @@ def make_vec_env(config: TrainDrlVoConfig, torch_threads: int = 1):
     """`config.envs` DrlVoEnv in worker processes (SubprocVecEnv; one env: in this process), with episode stats."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    fns = [_make_env(config.scenario, config.agents, config.max_speed, torch_threads) for _ in range(config.envs)]
+    worker = config.envs > 1
+    fns = [_make_env(config.scenario, config.agents, config.max_speed, torch_threads, worker) for _ in range(config.envs)]
     vec = SubprocVecEnv(fns, start_method="forkserver") if config.envs > 1 else DummyVecEnv(fns)
     return VecMonitor(vec)
+
+
+def _stop_workers(vec) -> None:
+    """End the env worker processes without their answers. SubprocVecEnv.close() first collects the results of a
+    step in flight, and after a Ctrl-C between two workers' answers it waits forever for the one already read."""
+    inner = getattr(vec, "venv", vec)  # VecMonitor -> SubprocVecEnv (or DummyVecEnv: no processes)
+    processes = getattr(inner, "processes", None)
+    if processes is None:
+        vec.close()
+        return
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        process.join(5)
+    for remote in getattr(inner, "remotes", []):
+        remote.close()
+    inner.closed = True
 
 
 def export_policy(model, extractor: str, directory: str | os.PathLike, meta: dict | None = None) -> Path:
@@ -345,8 +366,10 @@ def train_drl_vo(
         if remaining > 0:
             model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False)
         save(model)
-    finally:
-        vec.close()
+    except BaseException:  # Ctrl-C or an error mid-step: SB3's close() would wait for answers that may never come
+        _stop_workers(vec)
+        raise
+    vec.close()
     elapsed = time.perf_counter() - start
     points = curve(rows, curve_every)
     rate = (int(model.num_timesteps) - done_before) / max(elapsed, 1e-9)
