@@ -254,8 +254,9 @@ def parse_overrides(items: tuple[str, ...]) -> dict:
         key, sep, text = item.partition("=")
         if not sep or not all(part.isidentifier() for part in key.split(".")):
             raise ConfigError(f"planner_config entries must be KEY=VALUE, got {item!r}")
-        if text.strip().lower() in words:
-            out[key] = words[text.strip().lower()]
+        word = text.strip().lower()
+        if word in words:
+            out[key] = words[word]
             continue
         try:
             out[key] = ast.literal_eval(text)

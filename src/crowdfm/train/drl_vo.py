@@ -119,7 +119,7 @@ def make_vec_env(config: TrainDrlVoConfig, torch_threads: int = 1):
 
     worker = config.envs > 1
     fns = [_make_env(config.scenario, config.agents, config.max_speed, torch_threads, worker) for _ in range(config.envs)]
-    vec = SubprocVecEnv(fns, start_method="forkserver") if config.envs > 1 else DummyVecEnv(fns)
+    vec = SubprocVecEnv(fns, start_method="forkserver") if worker else DummyVecEnv(fns)
     return VecMonitor(vec)
 
 
