@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import signal
 import sys
+import threading
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: ("module:function", one-line help)
@@ -42,6 +44,23 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like a Ctrl-C so that the same clean-up runs (worker processes ended,
+    partial files removed): a scheduler's or `kill`'s stop leaves no worker writing after the command is gone."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def _terminate_as_interrupt():
+    """Make SIGTERM raise `Terminated` in this (main) thread; returns the previous handler, or None when this is
+    not the main thread (signals cannot be handled there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
+
+
 def main(argv: list[str] | None = None) -> int:
     import tyro
 
@@ -57,14 +76,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module, func = COMMANDS[name][0].split(":")
     fn = getattr(importlib.import_module(module), func)
+    previous = _terminate_as_interrupt()
     try:
         result = tyro.cli(fn, args=rest, prog=f"crowdfm {name}")
     except CrowdFMError as e:
         print(f"crowdfm {name}: error: {e}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"crowdfm {name}: terminated (finished work is kept; run again to resume)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"crowdfm {name}: interrupted (finished work is kept; run again to resume)", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return int(result) if isinstance(result, int) else 0
 
 

@@ -52,14 +52,17 @@ class Executor:
         """The jobs as they finish (for the in-process executor: in order, each run when it is reached)."""
         raise NotImplementedError
 
-    def shutdown(self, cancel: bool = False) -> None:
-        pass
+    def shutdown(self, cancel: bool = False, stop_running: bool = False) -> None:
+        """cancel: drop the calls not started yet; stop_running: also end the ones running (their work is lost)."""
 
     def __enter__(self) -> "Executor":
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self.shutdown(cancel=exc_type is not None)
+        # an interrupt (Ctrl-C, or SIGTERM through `crowdfm.cli`) stops running calls too; another error lets
+        # them finish, so that what they were about to write is kept
+        self.shutdown(cancel=exc_type is not None,
+                      stop_running=exc_type is not None and issubclass(exc_type, KeyboardInterrupt))
 
 
 class _LazyJob(Job):
@@ -133,8 +136,15 @@ class PoolExecutor(Executor):
         for future in _futures_as_completed(by_future):
             yield by_future[future]
 
-    def shutdown(self, cancel: bool = False) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=cancel)  # running jobs finish (a Ctrl-C reaches them too)
+    def shutdown(self, cancel: bool = False, stop_running: bool = False) -> None:
+        if stop_running:
+            # concurrent.futures has no public way to end running workers before Python 3.14
+            # (ProcessPoolExecutor.terminate_workers), so its process table is read here. Without this a SIGTERM
+            # to the main process leaves the workers running their jobs to the end, writing into the output folder
+            # after the command has gone.
+            for process in list((getattr(self._pool, "_processes", None) or {}).values()):
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=cancel)
 
 
 def import_ray():
@@ -193,7 +203,7 @@ class RayExecutor(Executor):
             for ref in done:
                 yield by_ref[ref]
 
-    def shutdown(self, cancel: bool = False) -> None:
+    def shutdown(self, cancel: bool = False, stop_running: bool = False) -> None:
         if self._started and self._ray.is_initialized():
             self._ray.shutdown()  # also ends the tasks still running
         self._started = False
