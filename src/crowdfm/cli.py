@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-flow": ("crowdfm.eval.flow_quality:eval_flow", "flow model quality on the validation split"),
     "train-crowdsurfer": ("crowdfm.train.crowdsurfer:train_crowdsurfer", "train the CrowdSurfer baseline (VQ-VAE, then its prior)"),
     "eval-crowdsurfer": ("crowdfm.eval.crowdsurfer_quality:eval_crowdsurfer", "CrowdSurfer model quality on the validation split"),
+    "quantize-checkpoint": ("crowdfm.models.quantize:quantize_checkpoint", "an int8 copy of a checkpoint folder (a few MB; loads like the float one)"),
     "train-scorer": ("crowdfm.train.scorer:train_scorer", "train the learned scorer on human trajectories"),
     "train-drl-vo": ("crowdfm.train.drl_vo:train_drl_vo", "train the DRL-VO baseline with PPO (resumable; needs crowdfm[rl])"),
     "hlp": ("crowdfm.eval.hlp:hlp", "human-likeness (HLP) of selectors on human trajectories"),

@@ -1,21 +1,24 @@
-"""Golden outputs of the CrowdSurfer weights of the README (`crowdfm train-crowdsurfer ... --vqvae-steps 6000
---prior-steps 6000`, SHA-256 847486e5...) when they are placed in `src/crowdfm/weights/crowdsurfer/`: a refactor
-that changes what the prior draws and the VQ-VAE decodes for a fixed seed fails here. The package does not ship
-them (20 MB: over the repository's size limit for a tracked file), so without them these tests skip. After
-deliberately retraining, regenerate the numbers with `golden_crowdsurfer_endpoints()` (and say so in the commit)."""
+"""Golden outputs of the shipped CrowdSurfer weights (`src/crowdfm/weights/crowdsurfer/`: the int8 copy, made by
+`crowdfm quantize-checkpoint`, of the README's `crowdfm train-crowdsurfer ... --vqvae-steps 6000 --prior-steps 6000`,
+float32 SHA-256 847486e5...): a refactor that changes what the prior draws and the VQ-VAE decodes for a fixed seed
+fails here. The float32 original gives the same codes and end points within 1 mm of these. After deliberately
+retraining, regenerate the numbers with `golden_crowdsurfer_endpoints()` (and say so in the commit). A checkout
+without the weights skips these tests."""
 
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
+from crowdfm.models.quantize import is_quantized
 from crowdfm.observation import Observation
 from crowdfm.planning.base import make_planner
 from crowdfm.planning.crowdsurfer_planner import SHIPPED_CROWDSURFER
 
 pytestmark = pytest.mark.skipif(not (SHIPPED_CROWDSURFER / "model.safetensors").exists(),
-                                reason="no CrowdSurfer weights in the package (train them: README)")
+                                reason="no CrowdSurfer weights in this checkout")
 
-GOLDEN = [[4.36192, 0.45707], [4.13194, 0.68471], [4.22986, 0.77262], [1.75789, 0.37002]]
+GOLDEN = [[4.36276, 0.45769], [4.13235, 0.68443], [4.22978, 0.77312], [1.75872, 0.37015]]
 """end points (K=4, 2) of the decoded prior samples for generator seed 0"""
 
 
@@ -43,7 +46,8 @@ def test_shipped_crowdsurfer_samples_are_pinned():
 
 
 def test_shipped_crowdsurfer_is_small_and_plans_forward_in_open_space():
-    assert (SHIPPED_CROWDSURFER / "model.safetensors").stat().st_size < 25e6  # 5.0 M parameters in float32: the issue's sizes
+    assert (SHIPPED_CROWDSURFER / "model.safetensors").stat().st_size < 6.5e6  # 5.0 M parameters, 4.8 M of them int8
+    assert is_quantized(load_file(str(SHIPPED_CROWDSURFER / "model.safetensors")))
     plan = make_planner("crowdsurfer").plan(Observation.empty(goal=(6.0, 0.0)))
     assert plan.safe and np.all(np.isfinite(plan.coeffs))
     assert plan.waypoints[-1, 0] > 1.0  # open space: it goes forward, towards the goal

@@ -27,6 +27,7 @@ from torch import nn
 from crowdfm.errors import CheckpointError, ConfigError
 from crowdfm.io import atomic_write, file_sha256
 from crowdfm.models.flow import FlowModel, FlowModelConfig
+from crowdfm.models.quantize import dequantize_tensors
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -138,7 +139,8 @@ def verify_weights(directory: str | os.PathLike, sha256: str | None) -> None:
 def load_weights(module: nn.Module, directory: str | os.PathLike, kind: str = "", sha256: str | None = None) -> None:
     """Load `directory/model.safetensors` into `module`: every tensor's name and shape checked (`check_state`),
     then the file against `sha256` when given (a file of the right layout whose bytes changed), before anything
-    is loaded; `kind` ("scorer ", ...) only words the message."""
+    is loaded; an int8 file (`crowdfm.models.quantize`) is dequantized to float32 first. `kind` ("scorer ", ...)
+    only words the message."""
     path = Path(directory) / WEIGHTS_FILE
     try:
         tensors = load_file(str(path))
@@ -146,6 +148,10 @@ def load_weights(module: nn.Module, directory: str | os.PathLike, kind: str = ""
         raise CheckpointError(f"no {WEIGHTS_FILE} in {kind}checkpoint folder {Path(directory)}") from None
     except SafetensorError as e:
         raise CheckpointError(f"{path} is not a readable safetensors file: {e}") from None
+    try:
+        tensors = dequantize_tensors(tensors, source=str(path))
+    except ValueError as e:
+        raise CheckpointError(str(e)) from None
     check_state(module, tensors, source=str(path))
     verify_weights(directory, sha256)
     module.load_state_dict(tensors)
