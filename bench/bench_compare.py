@@ -1,7 +1,7 @@
 """Per-stage cycle times of this tree against another source tree (e.g. main before a change), in one run.
 
     python bench/bench_compare.py --baseline-src ../main/src [--world plaza] [--cycles 60] [--rounds 3]
-                                  [--planners crowdfm crowdfm-cost cfm-noguide cem cem:priest]
+                                  [--planners crowdfm crowdfm-scorer cfm-noguide cem cem:priest]
 
 Two source trees cannot be imported into one process (both are `crowdfm`), so each round runs one worker process
 per tree, alternately (baseline, this tree, baseline, ...), each driving every planner through the runner's own
@@ -70,7 +70,7 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=60, help="cycles per planner, worker and round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--planners", nargs="+", default=["crowdfm", "crowdfm-cost", "cfm-noguide", "cem", "cem:priest"])
+    parser.add_argument("--planners", nargs="+", default=["crowdfm", "crowdfm-scorer", "cfm-noguide", "cem", "cem:priest"])
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                         help="what the stage columns measure: wall time, or the planning thread's CPU time (on a "
                              "loaded machine the wall clock also counts the waits for a core; plan() stays wall)")

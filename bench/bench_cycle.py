@@ -5,7 +5,7 @@
 
 A planner is NAME, NAME:PRESET (cem:priest, `CEMConfig.preset`) or NAME:KEY=VALUE,... (fields of its config, as
 `crowdfm run --planner-config` takes them; the crowdfm family gets `--checkpoint` and `--candidates` unless the
-spec sets them). Each planner (crowdfm, cfm, cfm-noguide, crowdfm-cost; K = 64 by default) drives the robot itself in the world,
+spec sets them). Each planner (crowdfm, cfm, cfm-noguide, crowdfm-scorer; K = 64 by default) drives the robot itself in the world,
 through the runner's own episode loop (`crowdfm.eval.runner.simulate_episode`), for `--cycles` planning cycles
 (episodes of seed S, S+1, ... capped at that many cycles of time limit). A thin wrapper around the planner
 records each cycle's `Plan.timings` (encode / flow / projection / selection / total, the planner's own clocks)
@@ -40,7 +40,7 @@ from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.eval.runner import build_planner, parse_overrides
 from crowdfm.planning.base import Plan, make_planner
 
-PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-cost")
+PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-scorer")
 """the crowdfm family: the default planners, and the names that take a flow checkpoint and K"""
 STAGES = ("encode", "flow", "projection", "selection", "total")
 TARGET_MS = 20.0

@@ -4,12 +4,12 @@
                                   [--data DIR] [--samples 200] [--solvers euler:5 heun:2 ab2:3:late ...]
 
 Observations: with `--data`, a seeded subset of the expert dataset's validation split (`ExpertDataset`, the
-episodes `crowdfm eval-flow` evaluates on); otherwise short closed-loop rollouts of `crowdfm-cost` in each world
+episodes `crowdfm eval-flow` evaluates on); otherwise short closed-loop rollouts of `crowdfm` in each world
 (every third cycle of episodes seed 0, 1, ..., `--observations` per world).
 
 Each solver setting SOLVER:STEPS[:SCHEDULE] (`crowdfm.models.flow.SOLVERS`, `SCHEDULES`) draws K candidates per
 observation through the registered planners themselves with the same noise (one torch seed per observation
-shared by every setting), in two pipelines: `cfm-noguide` (the flow alone) and `crowdfm-cost` (guidance +
+shared by every setting), in two pipelines: `cfm-noguide` (the flow alone) and `crowdfm` (guidance +
 projection, the `crowdfm` candidates). Per observation and pipeline, with `crowdfm.eval.flow_quality`'s metric
 code and the planners' own collision-free test:
 
@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parent
 REFERENCE, BASE = "euler:50", "euler:5"
 DEFAULT_SOLVERS = (BASE, REFERENCE, "euler:3", "euler:4", "euler:3:late", "euler:4:late", "ab2:3", "ab2:4",
                    "ab2:3:late", "midpoint:2", "heun:2", "heun:1", "midpoint:1")
-PIPELINES = {"flow": "cfm-noguide", "guided+projected": "crowdfm-cost"}
+PIPELINES = {"flow": "cfm-noguide", "guided+projected": "crowdfm"}
 
 
 def parse_setting(text: str) -> dict:
@@ -57,13 +57,13 @@ def parse_setting(text: str) -> dict:
 
 
 def rollout_observations(world_name: str, count: int, every: int = 3, seed: int = 0) -> list[Observation]:
-    """`count` observations from closed-loop episodes of crowdfm-cost in `world_name` (every `every`-th cycle)."""
+    """`count` observations from closed-loop episodes of crowdfm in `world_name` (every `every`-th cycle)."""
     from crowdfm.planning.controller import Controller
     from crowdfm.sim.scenario import load_scenario
     from crowdfm.sim.world import World, WorldConfig
 
     world = World(load_scenario(world_name), WorldConfig(time_limit=every * count * 0.1 / 2 + 1.0))
-    planner = make_planner("crowdfm-cost")
+    planner = make_planner("crowdfm")
     out, episode = [], 0
     while len(out) < count:
         obs, outcome, step = world.reset(seed + episode), None, 0

@@ -53,7 +53,7 @@ def truncated_run_json(tmp: Path) -> list[str]:
 
 def checkpoint(tmp: Path, edit) -> list[str]:
     """The shipped flow checkpoint copied to tmp/ckpt, its config.json edited by edit(dict) (or the weights'
-    bytes by edit(bytearray) when edit takes `weights`), used by crowdfm-cost."""
+    bytes by edit(bytearray) when edit takes `weights`), used by crowdfm."""
     folder = tmp / "ckpt"
     shutil.copytree(WEIGHTS_DIR / "flow", folder)
     saved = json.loads((folder / "config.json").read_text())
@@ -64,7 +64,7 @@ def checkpoint(tmp: Path, edit) -> list[str]:
     else:
         edit(saved)
         (folder / "config.json").write_text(json.dumps(saved))
-    return run_args("crowdfm-cost", f"checkpoint={folder}")(tmp)
+    return run_args("crowdfm", f"checkpoint={folder}")(tmp)
 
 
 def no_config_key(saved: dict) -> None:

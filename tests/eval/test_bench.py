@@ -32,7 +32,7 @@ def test_paper_suite_resolves_to_the_paper_tables():
     assert {c.label for c in guidance.cells} == {"cfm[steps=5]", "cfm-noguide[steps=5]"}
     assert {c.world for c in guidance.cells} == {"cumberland_25", "lobby_25", "freiburg_25"}
     assert all(c.config == {"steps": 5} for c in guidance.cells) and guidance.reference == "cfm[steps=5]"
-    assert {c.planner for c in tables["selector"].cells} == {"crowdfm", "crowdfm-cost"}
+    assert {c.planner for c in tables["selector"].cells} == {"crowdfm", "crowdfm-scorer"}
     drl = tables["cfm_vs_drlvo"]
     if "drl-vo" not in runnable:  # skipped with a note until the baseline (and its policy) lands
         assert {c.planner for c in drl.cells} == {"cfm"} and "drl-vo" in drl.notes[0] and "skipped" in drl.notes[0]

@@ -116,7 +116,7 @@ def test_crowdfm_planner_selects_with_a_saved_scorer(saved, tmp_path):
     flow_dir = save_model(FlowModel(TINY_FLOW_ONE_LEVEL),
                           tmp_path / "flow")
     config = CrowdFMConfig(checkpoint=str(flow_dir), num_samples=8, steps=2, selector="scorer", scorer_checkpoint=str(folder))
-    cost = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=8, steps=2))
+    cost = make_planner("crowdfm", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=8, steps=2))
     for obs in (crowded(), Observation.empty(goal=(6.0, 1.0), velocity=(0.6, 0.0))):
         plan = make_planner("crowdfm", config=config).plan(obs)
         with torch.no_grad():

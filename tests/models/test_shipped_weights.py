@@ -65,6 +65,8 @@ def test_shipped_weights_are_small_and_load_through_the_planner():
     from crowdfm.planning.base import make_planner
 
     assert (SHIPPED_FLOW / "model.safetensors").stat().st_size < 5e6
-    plan = make_planner("crowdfm-cost").plan(Observation.empty())
+    plan = make_planner("crowdfm").plan(Observation.empty())
     assert plan.safe and np.all(np.isfinite(plan.coeffs))
+    scored = make_planner("crowdfm-scorer")  # the shipped scorer loads too
+    assert scored.scorer is not None and scored.plan(Observation.empty()).safe
     assert plan.waypoints[-1, 0] > 1.0  # open space: it goes forward, towards the goal

@@ -1,4 +1,4 @@
-"""The Crowd-FM planners (cfm, cfm-noguide, crowdfm, crowdfm-cost) through the planner protocol, with a tiny
+"""The Crowd-FM planners (cfm, cfm-noguide, crowdfm, crowdfm-scorer) through the planner protocol, with a tiny
 random-init flow model whose normaliser is fitted to straight-line trajectories (samples look like paths in
 metres, so collisions, guidance and projection act as they do with trained weights)."""
 
@@ -22,8 +22,8 @@ from crowdfm.planning.controller import Controller, ControllerConfig
 from crowdfm.planning.crowdfm_planner import CrowdFMConfig
 from crowdfm.trajectory import DEFAULT_BASIS
 
-VARIANTS = ("cfm", "cfm-noguide", "crowdfm", "crowdfm-cost")
-PROJECTED = ("crowdfm", "crowdfm-cost")
+VARIANTS = ("cfm", "cfm-noguide", "crowdfm", "crowdfm-scorer")
+PROJECTED = ("crowdfm", "crowdfm-scorer")
 TINY = FlowModelConfig(encoder=EncoderConfig(d_model=16, point_hidden=16, fusion_layers=1),
                        unet=UNetConfig(channels=(16,), time_dim=8))
 K = 16
@@ -89,8 +89,8 @@ def test_variants_differ_as_documented(checkpoint):
     """cfm and cfm-noguide draw the same noise; guidance moves the samples; the projection changes them again."""
     plans = {name: planner(name, checkpoint).plan(crowded()) for name in VARIANTS}
     assert not np.allclose(plans["cfm"].candidates, plans["cfm-noguide"].candidates, atol=1e-3)
-    assert not np.allclose(plans["cfm"].candidates, plans["crowdfm-cost"].candidates, atol=1e-3)
-    np.testing.assert_allclose(plans["crowdfm"].candidates, plans["crowdfm-cost"].candidates, atol=1e-6)
+    assert not np.allclose(plans["cfm"].candidates, plans["crowdfm"].candidates, atol=1e-3)
+    np.testing.assert_allclose(plans["crowdfm"].candidates, plans["crowdfm-scorer"].candidates, atol=1e-6)
     assert plans["cfm"].info["residual"] == 0.0 and plans["crowdfm"].info["residual"] >= 0.0
 
 
@@ -105,7 +105,7 @@ def test_degenerate_observations_give_finite_plans(checkpoint, case):
         obs.points_mask[:] = False
     if case in ("no_peds", "empty"):
         obs.peds_mask[:] = False
-    for name in ("cfm", "crowdfm"):
+    for name in ("cfm", "crowdfm", "crowdfm-scorer"):
         plan = planner(name, checkpoint).plan(obs)
         assert_valid_plan(plan)
         assert np.isfinite(plan.info["residual"])
@@ -214,15 +214,15 @@ def test_endpoint_guidance_reaches_the_sampler_and_lowers_the_cost(checkpoint):
     assert l_plain > 0.05 and l_end < 0.7 * l_plain
 
 def test_selector_cost_selects_by_the_cost_function_by_every_route(checkpoint):
-    """`crowdfm` configured with selector="cost" ranks by J, whether the config, a keyword or the command
-    line's --planner-config says so; its default is the scorer."""
+    """`crowdfm-scorer` configured with selector="cost" ranks by J, whether the config, a keyword or the command
+    line's --planner-config says so; its default is the scorer, `crowdfm`'s the cost function (SELECTOR_CHOICE)."""
     from crowdfm.eval.runner import build_planner
 
     obs = crowded()
     routes = {
-        "config": make_planner("crowdfm", config=CrowdFMConfig(checkpoint=checkpoint, num_samples=K, steps=3)),
-        "keyword": make_planner("crowdfm", checkpoint=checkpoint, num_samples=K, steps=3, selector="cost"),
-        "command line": build_planner("crowdfm", {"checkpoint": checkpoint, "num_samples": K, "steps": 3,
+        "config": make_planner("crowdfm-scorer", config=CrowdFMConfig(checkpoint=checkpoint, num_samples=K, steps=3)),
+        "keyword": make_planner("crowdfm-scorer", checkpoint=checkpoint, num_samples=K, steps=3, selector="cost"),
+        "command line": build_planner("crowdfm-scorer", {"checkpoint": checkpoint, "num_samples": K, "steps": 3,
                                                   "selector": "cost"}),
     }
     for route, p in routes.items():
@@ -234,7 +234,9 @@ def test_selector_cost_selects_by_the_cost_function_by_every_route(checkpoint):
         J = p.cost.score(xi, residual, p.cost.scene(obs.sanitized()))
         np.testing.assert_allclose(plan.candidates, xi.numpy(), err_msg=route)
         np.testing.assert_allclose(plan.costs, J.numpy(), rtol=1e-6, err_msg=route)
-    assert make_planner("crowdfm", checkpoint=checkpoint).config.selector == "scorer"
+    assert make_planner("crowdfm-scorer", checkpoint=checkpoint).config.selector == "scorer"
+    default = make_planner("crowdfm", checkpoint=checkpoint)
+    assert default.config.selector == "cost" and default.scorer is None
 
 
 def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
@@ -249,16 +251,16 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
     obs.points_mask[:] = True
     obs.peds[0] = [2.5, 0.0, -1.0, 0.0]
     obs.peds_mask[0] = True
-    plain = planner("crowdfm-cost", checkpoint, safety=SafetyModel()).plan(obs)
+    plain = planner("crowdfm", checkpoint, safety=SafetyModel()).plan(obs)
     assert plain.info["tier"] == "rank" and not plain.evasive
-    p = planner("crowdfm-cost", checkpoint, safety=SafetyModel(evade=True))
+    p = planner("crowdfm", checkpoint, safety=SafetyModel(evade=True))
     plan = p.plan(obs)
     assert plan.info["tier"] == "evade" and plan.evasive and len(plan.candidates) == K + 1
     scene = p.cost.scene(obs.sanitized())
     score = p.cost.evasion(torch.as_tensor(plan.candidates), scene)
     assert plan.chosen == int(torch.argmax(score))
     assert plan.info["option"] == ("candidate" if plan.chosen < K else "stop")
-    escaping = planner("crowdfm-cost", checkpoint, safety=SafetyModel(evade=True, escapes=True)).plan(obs)
+    escaping = planner("crowdfm", checkpoint, safety=SafetyModel(evade=True, escapes=True)).plan(obs)
     assert escaping.info["tier"] == "evade" and len(escaping.candidates) > K + 1  # the escape manoeuvres joined
     assert escaping.info["option"] in ("candidate", "escape", "stop")
 
@@ -266,7 +268,7 @@ def test_evade_tier_picks_the_clearest_option_and_marks_it_evasive(checkpoint):
 def test_frozen_and_eager_networks_plan_alike(checkpoint):
     """`freeze` (the default: encoder, U-Net and scorer frozen) changes nothing but float rounding: same
     candidates, same choice, same scores."""
-    for name in ("cfm", "crowdfm"):
+    for name in ("cfm", "crowdfm-scorer"):
         frozen, eager = planner(name, checkpoint), planner(name, checkpoint, freeze=False)
         assert frozen.velocity is not None and eager.velocity is None
         for seed in range(3):
@@ -278,10 +280,10 @@ def test_frozen_and_eager_networks_plan_alike(checkpoint):
 
 @pytest.mark.parametrize("solver,schedule", [("heun", "uniform"), ("midpoint", "late"), ("ab2", "early")])
 def test_other_ode_solvers_plan_through_the_config(checkpoint, solver, schedule):
-    p = make_planner("crowdfm-cost", checkpoint=checkpoint, num_samples=K, steps=2, solver=solver, schedule=schedule)
+    p = make_planner("crowdfm", checkpoint=checkpoint, num_samples=K, steps=2, solver=solver, schedule=schedule)
     plan = p.plan(crowded())
     assert_valid_plan(plan)
-    euler = make_planner("crowdfm-cost", checkpoint=checkpoint, num_samples=K, steps=2).plan(crowded())
+    euler = make_planner("crowdfm", checkpoint=checkpoint, num_samples=K, steps=2).plan(crowded())
     assert not np.allclose(plan.candidates, euler.candidates)
 
 
@@ -312,14 +314,14 @@ def test_split_over_threads_plans_alike(checkpoint):
 
 
 def test_the_full_pipeline_uses_the_measured_safety_model_and_vanilla_cfm_the_plain_one(checkpoint):
-    """crowdfm and crowdfm-cost share CROWDFM_SAFETY (chosen by the paired 50-seed runs in the README); the flow-only
+    """crowdfm and crowdfm-scorer share CROWDFM_SAFETY (chosen by the paired 50-seed runs in the README); the flow-only
     baselines keep SafetyModel()'s defaults; a planner-config override still replaces a field of it."""
     from crowdfm.planning.crowdfm_planner import CROWDFM_SAFETY
     from crowdfm.planning.selection import SafetyModel
 
     assert CROWDFM_SAFETY != SafetyModel() and CROWDFM_SAFETY.evade and CROWDFM_SAFETY.ghost_radius > 0
     assert CROWDFM_SAFETY.ped_growth == 0.2 and SafetyModel().ped_growth == 0.0
-    for name in ("crowdfm", "crowdfm-cost"):
+    for name in ("crowdfm", "crowdfm-scorer"):
         assert planner(name, checkpoint).config.safety == CROWDFM_SAFETY
     for name in ("cfm", "cfm-noguide"):
         assert planner(name, checkpoint).config.safety == SafetyModel()
@@ -335,7 +337,7 @@ def test_keep_going_makes_the_last_candidate_the_constant_velocity_path(checkpoi
     kept, _, _ = planner("cfm-noguide", checkpoint, keep_going=True).candidates(obs)  # no guidance, no projection
     np.testing.assert_allclose(kept[-1].numpy(), DEFAULT_BASIS.straight_line(np.zeros(2), obs.velocity), atol=1e-6)
     torch.testing.assert_close(kept[:-1], plain[:-1])  # the same noise: the other K - 1 samples unchanged
-    projected, residual, _ = planner("crowdfm-cost", checkpoint, keep_going=True).candidates(obs)
+    projected, residual, _ = planner("crowdfm", checkpoint, keep_going=True).candidates(obs)
     assert projected.shape == (K, 2, 11) and torch.isfinite(projected).all() and residual.shape == (K,)
     standing = replace(obs, velocity=np.zeros(2, np.float32))
     torch.testing.assert_close(planner("cfm-noguide", checkpoint, keep_going=True).candidates(standing)[0],

@@ -365,6 +365,40 @@ def test_evasion_score_matches_a_loop_and_stop_brakes_at_a_max():
     assert stop[-1, 0] == pytest.approx(0.8**2 / 2, abs=0.02) and np.abs(stop[:, 1]).max() < 1e-6  # 0.32 m
 
 
+def test_evasion_without_slack_on_points_matches_a_loop():
+    """`evade_slack_points=False`: the slack forgives later conflicts with pedestrians only; a wall counts in full."""
+    from crowdfm.trajectory import DEFAULT_BASIS
+
+    obs = observation([[2.5, 0.3]], [[3.0, -1.0, 0.0, 0.4]])
+    obs.velocity[:] = (0.8, 0.0)
+    cost = CostFunction(safety=SafetyModel(evade=True, evade_horizon=2.0, evade_slack=0.3, evade_slack_points=False))
+    cands = lines_to([(5.0, 0.0), (4.0, -2.0), (3.0, 1.5)])
+    got = cost.evasion(cands, cost.scene(obs)).numpy()
+    for c, g in zip(cands.numpy(), got):
+        pos = DEFAULT_BASIS.positions(c.astype(np.float64))
+        want = min(min(math.dist(pos[k], (2.5, 0.3)) - 0.3, math.dist(pos[k], (3.0, -1.0 + 0.4 * t)) - 0.55 + 0.3 * t)
+                   for k, t in enumerate(DEFAULT_BASIS.times) if t <= 2.0 + 1e-9)
+        assert g == pytest.approx(want, abs=1e-4)
+    with pytest.raises(CrowdFMError, match="evade_slack_points"):
+        SafetyModel(evade_slack_points=0)
+
+
+def test_an_escape_into_a_wall_is_not_forgiven_without_slack_on_points():
+    """A wall 1.2 m to the left and a pedestrian closing from behind: with the slack on points the path into the
+    wall (reaching it after 1.5 s) is forgiven 0.375 m of its overlap and scores above zero; without it, the wall
+    counts in full and the path away from both scores better."""
+    wall = [[x, 1.2] for x in np.linspace(-1.0, 3.0, 21)]
+    obs = observation(wall, [[-1.0, 0.0, 1.4, 0.0]], num_points=24)
+    obs.velocity[:] = (0.5, 0.0)
+    into_wall, right = lines_to([(2.5, 4.0), (2.5, -4.0)])  # at the wall line after 1.5 s / away from both
+    forgiving = CostFunction(safety=SafetyModel(evade=True, evade_slack=0.25))
+    strict = CostFunction(safety=SafetyModel(evade=True, evade_slack=0.25, evade_slack_points=False))
+    both = torch.stack([into_wall, right])
+    loose, tight = forgiving.evasion(both, forgiving.scene(obs)), strict.evasion(both, strict.scene(obs))
+    assert float(loose[0]) > 0.0 > float(tight[0]) and float(tight[0]) < float(loose[0]) - 0.3
+    assert float(tight[1]) > 0.0 > float(tight[0])
+
+
 def test_escapes_are_mirror_symmetric_unicycle_paths_within_the_limits():
     """Each escape manoeuvre starts at the robot, keeps within v_max and turns the way its heading says; the
     escape to -h is the mirror image of the one to +h (the unicycle has no side preference)."""

@@ -178,7 +178,7 @@ def test_mirrored_candidate_set(flow, tmp_path):
 
 
 def test_candidates_are_the_planners(flow, flow_dir, tmp_path):
-    """A sample's candidates are exactly what `crowdfm-cost` computes for the same (scaled) observation and
+    """A sample's candidates are exactly what `crowdfm` computes for the same (scaled) observation and
     noise seed: the whole planner runs in the scaled world."""
     path = walkers(tmp_path / "w.txt", speeds=(1.4,))
     s = next(iter(human_samples(path, config=HUMAN)))
@@ -187,7 +187,7 @@ def test_candidates_are_the_planners(flow, flow_dir, tmp_path):
     assert np.linalg.norm(scaled.velocity) == pytest.approx(1.0, rel=1e-5)
     xi, residual, _ = candidate_planner(flow[0], config).candidates(scaled.sanitized(), torch.Generator().manual_seed(3))
     assert xi.shape == (K, 2, 11) and residual.shape == (K,)
-    plan = make_planner("crowdfm-cost", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=K, steps=3, seed=3)).plan(scaled)
+    plan = make_planner("crowdfm", config=CrowdFMConfig(checkpoint=str(flow_dir), num_samples=K, steps=3, seed=3)).plan(scaled)
     np.testing.assert_allclose(xi, plan.candidates, atol=1e-6)
 
 

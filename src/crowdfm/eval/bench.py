@@ -80,7 +80,7 @@ SUITES: dict[str, dict] = {
         "settings": [{"steps": 5}], "reference": "cfm[steps=5]"}]},
     "selector": {"tables": [{
         "name": "selector", "title": "Learned scorer against the cost function",
-        "planners": ["crowdfm", "crowdfm-cost"], "worlds": PAPER_WORLDS, "reference": "crowdfm"}]},
+        "planners": ["crowdfm", "crowdfm-scorer"], "worlds": PAPER_WORLDS, "reference": "crowdfm"}]},
     # small ones, for tests and a first look: seconds, not hours
     "smoke": {"episodes": 2, "time_limit": 4.0, "tables": [{
         "name": "smoke", "title": "Smoke test", "planners": ["goal", "dwa"], "worlds": ["corridor", "plaza"],

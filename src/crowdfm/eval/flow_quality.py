@@ -5,7 +5,7 @@ sample), through the registered planners themselves, so what is measured is what
 
     no guidance             `cfm-noguide`   flow samples, lambda = 0
     guidance                `cfm`           flow samples with the collision-cost guidance
-    guidance + projection   `crowdfm-cost`  the guided samples after the PRIEST projection (the `crowdfm` pipeline)
+    guidance + projection   `crowdfm`       the guided samples after the PRIEST projection (the `crowdfm` pipeline)
 
 and the stored expert modes are scored alike as a reference. Per sample and pipeline:
 
@@ -44,7 +44,7 @@ from crowdfm.planning.selection import CostFunction, Scene
 from crowdfm.provenance import machine
 from crowdfm.trajectory import DEFAULT_BASIS, greedy_modes, mean_waypoint_distance
 
-PIPELINES = {"no guidance": "cfm-noguide", "guidance": "cfm", "guidance + projection": "crowdfm-cost"}
+PIPELINES = {"no guidance": "cfm-noguide", "guidance": "cfm", "guidance + projection": "crowdfm"}
 """table row -> registered planner whose candidates it scores"""
 EXPERT = "expert (data)"
 METRICS = ("collision_free", "any_free", "best_of_k", "mean_to_expert", "pairwise", "modes")

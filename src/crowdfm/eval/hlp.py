@@ -8,7 +8,7 @@ location, `crowdfm.data.human.scene_name`) we report the mean over its samples o
 
     scorer             the learned scorer's choice
     cost               the cost function's choice: J of the planner configuration `candidates.planner` (default:
-                       `crowdfm-cost`'s), the one that made the candidates
+                       `crowdfm`'s), the one that made the candidates
     constant_velocity  the person's current velocity extrapolated over the horizon (no candidates)
     best_of_k          the candidate closest to the person: the floor any selector of these candidates reaches
     scorer_without_rule (not in the bar chart) the scorer's top candidate among all K, without the planners' rule
@@ -114,7 +114,7 @@ def hlp(
         train: leave-one-out: each scorer's training, as `crowdfm train-scorer --train.*` (val_fraction of the
             training scenes' people held out for validation).
         candidates: how the candidates are made, and the cost function of the "cost" column: the crowdfm
-            planner (default: crowdfm-cost's) and the human samples (stride, speeds), as `crowdfm train-scorer`.
+            planner (default: crowdfm's) and the human samples (stride, speeds), as `crowdfm train-scorer`.
         progress: show progress bars.
     """
     if leave_one_out and checkpoint is not None:

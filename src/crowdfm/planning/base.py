@@ -74,7 +74,7 @@ _LAZY: dict[str, str] = {
     "cfm": "crowdfm.planning.crowdfm_planner",
     "cfm-noguide": "crowdfm.planning.crowdfm_planner",
     "crowdfm": "crowdfm.planning.crowdfm_planner",
-    "crowdfm-cost": "crowdfm.planning.crowdfm_planner",
+    "crowdfm-scorer": "crowdfm.planning.crowdfm_planner",
     "crowdsurfer": "crowdfm.planning.crowdsurfer_planner",
     "drl-vo": "crowdfm.planning.drl_vo",
 }

@@ -16,10 +16,10 @@ One cycle of `crowdfm` (`CrowdFMPlanner.plan`), file by file:
 Registered names (the paper's ablations):
     cfm           flow + guidance, selection by the cost function, no projection ("vanilla CFM")
     cfm-noguide   the same with lambda = 0
-    crowdfm       flow + guidance + projection + selection by the shipped scorer, with CROWDFM_SAFETY
-    crowdfm-cost  flow + guidance + projection + cost-function selection, with CROWDFM_SAFETY
+    crowdfm         flow + guidance + projection + cost-function selection, with CROWDFM_SAFETY (the shipped pipeline)
+    crowdfm-scorer  the same, selecting with the shipped learned scorer (the paper's selection; see SELECTOR_CHOICE)
 A name only sets defaults (projection, guidance, selector, safety): a `config` passed to it is used as it is, and
-fields given as keywords override either (`make_planner("crowdfm", selector="cost")` selects by the cost).
+fields given as keywords override either (`make_planner("crowdfm", selector="scorer")` selects with the scorer).
 """
 
 from __future__ import annotations
@@ -169,7 +169,7 @@ class CrowdFMPlanner:
                 raise CheckpointError(
                     f"selector 'scorer': no scorer weights in {scorer_dir}; train them with `crowdfm train-scorer`"
                     + ("" if self.config.scorer_checkpoint else " (the package ships none yet)")
-                    + ", or use selector=cost (planner crowdfm-cost)")
+                    + ", or use selector=cost (planner crowdfm)")
             self.scorer = load_scorer(scorer_dir).eval()
         self.score = None if self.scorer is None else (
             FrozenScorer(self.scorer) if self.config.freeze else lambda inputs, xi: self.scorer(inputs, xi, None))
@@ -312,7 +312,7 @@ _variant("cfm", project=False, selector="cost")
 _variant("cfm-noguide", project=False, selector="cost", guidance=GuidanceConfig(scale=0.0))
 CROWDFM_SAFETY = SafetyModel(projection=Clearance(ped=0.3, point=0.1), guidance=Clearance(ped=0.3, point=0.5),
                               ped_growth=0.2, prefer=0.15, evade=True, ghost_radius=0.35)
-"""the safety model of the full pipeline (crowdfm, crowdfm-cost): wider projection and guidance margins around
+"""the safety model of the full pipeline (crowdfm, crowdfm-scorer): wider projection and guidance margins around
 people, a collision-free margin around people that grows 0.2 m per second of look-ahead, a margin tier in the
 selection, evasion when nothing is collision-free, LiDAR returns on tracked people left out. Paired against
 SafetyModel()'s defaults on seeds 1000-1049 (35 pedestrians; README "Safety-model switches"): lobby_35 42/50
@@ -322,5 +322,12 @@ none, seeds 1000-1049 (README "Margins that grow with look-ahead"): lobby_35 48/
 p = 0.0018), freiburg_35 37/50 against 26/50 (20 : 9, p = 0.061), cumberland_35 44/50 against 43/50 (6 : 5, p = 1).
 The flow-only baselines cfm and cfm-noguide keep SafetyModel() (the paper's vanilla CFM)."""
 
-_variant("crowdfm", selector="scorer", safety=CROWDFM_SAFETY)
-_variant("crowdfm-cost", selector="cost", safety=CROWDFM_SAFETY)
+SELECTOR_CHOICE = "cost"
+"""the shipped pipeline's selector. The learned scorer (`crowdfm-scorer`) against the cost function on the benchmark
+of record's seeds 1000-1099 (35 pedestrians, CROWDFM_SAFETY, README "The benchmark of record"): lobby_35 95 against
+99/100 (only the scorer : only the cost 1 : 5, exact McNemar p = 0.22), freiburg_35 69 against 72 (19 : 22,
+p = 0.76), cumberland_35 88 against 100 (0 : 12, p = 0.0005); over the three worlds 20 : 39 (p = 0.018). So
+`crowdfm` selects with the cost function until a scorer is not worse in closed loop (the scorer issue)."""
+
+_variant("crowdfm", selector=SELECTOR_CHOICE, safety=CROWDFM_SAFETY)
+_variant("crowdfm-scorer", selector="scorer", safety=CROWDFM_SAFETY)

@@ -104,6 +104,9 @@ class SafetyModel:
     """seconds of look-ahead of the evasion score"""
     evade_slack: float = 0.25
     """m/s: the evasion score forgives a conflict this much per second it lies ahead (later ones can still be avoided)"""
+    evade_slack_points: bool = True
+    """whether that slack also forgives conflicts with LiDAR points (walls); False: only those with pedestrians,
+    whose predicted positions grow uncertain with look-ahead, and a wall ahead counts in full"""
     ghost_radius: float = 0.0
     """LiDAR points closer than this to a tracked pedestrian's centre are returns from that person, not static
     obstacles, and are left out of the obstacle sets (the person is there as a track), m; 0: keep every point"""
@@ -119,7 +122,7 @@ class SafetyModel:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ConfigError(f"SafetyModel.{name} must be a positive number of seconds, got {v!r}")
-        for name in ("evade", "escapes"):
+        for name in ("evade", "escapes", "evade_slack_points"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"SafetyModel.{name} must be True or False, got {getattr(self, name)!r}")
         for use in USES[:3]:
@@ -323,23 +326,30 @@ class CostFunction:
         clearance = self.clearance_profile(coeffs, scene).amin(dim=1)  # (E,)
         return clearance >= 0, clearance
 
-    def clearance_profile(self, coeffs: torch.Tensor, scene: Scene) -> torch.Tensor:
-        """(E, N): at each basis time, the smallest centre distance beyond the "free" one over every obstacle
-        (+inf without obstacles)."""
+    def clearance_profile(self, coeffs: torch.Tensor, scene: Scene, slots: slice = slice(None)) -> torch.Tensor:
+        """(E, N): at each basis time, the smallest centre distance beyond the "free" one over the obstacle slots
+        `slots` (default: every one; +inf without obstacles)."""
         positions = self.basis.positions_torch(coeffs)  # (E, N, 2)
-        if scene.positions.shape[1] == 0:
+        obstacles, free, mask = scene.positions[:, slots], scene.free_distance[slots], scene.obstacles.mask[slots]
+        if obstacles.shape[1] == 0:
             return positions.new_full(positions.shape[:2], float("inf"))
-        gap = torch.sqrt(sq_dist(positions, scene.positions)) - scene.free_distance.to(positions.dtype)[None]  # (E, O, N)
-        return gap.masked_fill(~scene.obstacles.mask[None, :, None], float("inf")).amin(dim=1)
+        gap = torch.sqrt(sq_dist(positions, obstacles)) - free.to(positions.dtype)[None]  # (E, O', N)
+        return gap.masked_fill(~mask[None, :, None], float("inf")).amin(dim=1)
 
     def evasion(self, coeffs: torch.Tensor, scene: Scene) -> torch.Tensor:
-        """(E,) evasion score: min over the times t <= evade_horizon of clearance(t) + evade_slack * t (m);
+        """(E,) evasion score: min over the times t <= evade_horizon of clearance(t) + evade_slack * t (m; with
+        `evade_slack_points` False the slack applies to the pedestrians' clearance only);
         larger is better. A trajectory that keeps clear now and leaves a conflict for later scores above one that
         runs into it soon."""
         times = self._times.to(coeffs.dtype)
         keep = times <= self.safety.evade_horizon + 1e-9
-        profile = self.clearance_profile(coeffs, scene)[:, keep]  # (E, N')
-        return (profile + self.safety.evade_slack * times[keep]).amin(dim=1)
+        slack = self.safety.evade_slack * times[keep]  # (N',)
+        if self.safety.evade_slack_points:
+            return (self.clearance_profile(coeffs, scene)[:, keep] + slack).amin(dim=1)
+        split = scene.obstacles.num_static
+        points = self.clearance_profile(coeffs, scene, slice(0, split))[:, keep]  # (E, N')
+        peds = self.clearance_profile(coeffs, scene, slice(split, None))[:, keep] + slack  # (E, N')
+        return torch.minimum(points, peds).amin(dim=1)
 
     def stop(self, scene: Scene) -> torch.Tensor:
         """(2, n+1) the straight stop: braking at a_max from the current speed along +x, then standing."""
