@@ -69,7 +69,10 @@ def test_ctrl_c_on_a_run_with_env_workers_is_a_one_line_stop(tmp_path):
     cmd = [sys.executable, "-m", "crowdfm.cli", "train-drl-vo", "--out", str(out), "--steps", "100000", "--envs", "2",
            "--scenario", "plaza", "--agents", "2", "--n-steps", "16", "--batch-size", "8", "--epochs", "1",
            "--checkpoint-every", "32", "--curve-every", "32", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # a shell's background job (`cmd &`) starts with SIGINT ignored and passes that on: give the run a terminal's
+    # default, as a user's Ctrl-C meets it
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (out / "checkpoint.zip").exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.2)  # the workers are up and stepping once a checkpoint was written
@@ -123,6 +126,7 @@ def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_step():
                 pass
 
     before = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal (a background job ignores SIGINT)
     pending: list = []
     handlers = _remember_interrupts(pending)
     try:
@@ -135,4 +139,5 @@ def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_step():
     finally:
         for signum, previous in handlers.items():
             signal.signal(signum, previous)
-    assert signal.getsignal(signal.SIGINT) is before
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.signal(signal.SIGINT, before)
