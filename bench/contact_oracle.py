@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from crowdfm import provenance
-from crowdfm.eval.trace import Trace
+from crowdfm.eval.metrics import contact
+from crowdfm.eval.trace import Trace, segment_distances
 from crowdfm.robot import RobotSpec
 
 ACCELERATIONS = 9
@@ -47,17 +48,6 @@ def rollouts(x: float, y: float, h: float, v: float, steps: int, dt: float, robo
     return out
 
 
-def wall_distance(points: np.ndarray, walls: np.ndarray) -> np.ndarray:
-    """(...,) distance of points (..., 2) to the nearest wall segment of walls (W, 4)."""
-    if len(walls) == 0:
-        return np.full(points.shape[:-1], np.inf)
-    a, b = walls[:, :2], walls[:, 2:]
-    ab = b - a  # (W, 2)
-    rel = points[..., None, :] - a  # (..., W, 2)
-    t = np.clip((rel * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(rel - t[..., None] * ab, axis=-1).min(-1)
-
-
 KEEP = (ACCELERATIONS // 2) * TURN_RATES + TURN_RATES // 2
 """index of (a, omega) = (0, 0) in the grid: keep the present velocity"""
 
@@ -71,24 +61,18 @@ def best_clearance(trace: Trace, k0: int, futures: np.ndarray, valid: np.ndarray
     paths = rollouts(x, y, h, v, len(futures), dt, robot)  # (M, S, 2)
     d = np.linalg.norm(paths[:, :, None, :] - futures[None], axis=-1)  # (M, S, P)
     d = np.where(valid[None], d, np.inf).min(axis=(1, 2)) - float(trace.ped_collision_distance)
-    walls = wall_distance(paths, trace.walls).min(axis=1) - float(trace.robot_radius)
+    walls = np.inf if len(trace.walls) == 0 else (
+        segment_distances(paths.reshape(-1, 2), trace.walls).min(axis=1).reshape(paths.shape[:2]).min(axis=1)
+        - float(trace.robot_radius))  # (M,)
     clearance = np.minimum(d, walls)  # (M,)
     return float(clearance.max()), float(clearance[KEEP])
 
 
-def contact_step(trace: Trace) -> tuple[int, int] | None:
-    """(step, pedestrian) of the first pedestrian contact, or None."""
-    d = np.linalg.norm(trace.peds - trace.robot[:, None, :2], axis=-1)
-    d = np.where(trace.ped_valid, d, np.inf)
-    hit = np.nonzero(d.min(axis=1) <= float(trace.ped_collision_distance))[0]
-    return (int(hit[0]), int(d[hit[0]].argmin())) if len(hit) else None
-
-
 def analyse(trace: Trace, leads: list[float], robot: RobotSpec) -> dict | None:
-    found = contact_step(trace)
-    if found is None:
+    found = contact(trace)  # the benchmark's own first contact (crowdfm.eval.metrics)
+    if found is None or found["kind"] != "pedestrian":
         return None
-    k, j = found
+    k, j = int(np.searchsorted(trace.t, found["time"])), int(found["pedestrian"])
     dt = float(trace.t[1] - trace.t[0])
     lag = max(1, int(round(0.25 / dt)))
     heading = trace.robot[k, 2]

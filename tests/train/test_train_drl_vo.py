@@ -108,36 +108,3 @@ def test_stopping_the_workers_does_not_wait_for_a_step_half_answered():
     assert done.wait(20), "_stop_workers waited for an answer already read"
     assert inner.closed and not any(p.is_alive() for p in inner.processes)
 
-
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the swallowed one, on purpose
-def test_an_interrupt_a_finalizer_swallows_is_raised_at_the_next_step():
-    """Python ignores exceptions in `__del__`: a Ctrl-C that lands there is lost. The training's handlers remember
-    it, and `raise_pending` (called by the training callback every step) raises it; the old handlers come back."""
-    import gc
-    import os
-    import signal
-
-    from crowdfm.train.drl_vo import _remember_interrupts, raise_pending
-
-    class Finalizer:
-        def __del__(self):
-            os.kill(os.getpid(), signal.SIGINT)  # the handler runs here, inside __del__: its exception is ignored
-            for _ in range(10000):
-                pass
-
-    before = signal.getsignal(signal.SIGINT)
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal (a background job ignores SIGINT)
-    pending: list = []
-    handlers = _remember_interrupts(pending)
-    try:
-        Finalizer()
-        gc.collect()
-        assert [number for number, _ in pending] == [signal.SIGINT]
-        with pytest.raises(KeyboardInterrupt):
-            raise_pending(pending)
-        raise_pending([])  # nothing pending: nothing raised
-    finally:
-        for signum, previous in handlers.items():
-            signal.signal(signum, previous)
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        signal.signal(signal.SIGINT, before)

@@ -42,13 +42,20 @@ def save_weights(module: nn.Module, directory: str | os.PathLike, config: dict, 
     """Write `module`'s tensors to `directory/model.safetensors` and `config` (a JSON-able dict, with the
     weights' SHA-256 added as `HASH_KEY`) to `directory/config.json`, each atomically; the JSON text is made
     first, so a `config` that is not JSON fails before any file is touched. Returns the directory."""
-    directory = Path(directory)
     tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+    return save_tensors(tensors, directory, config, {"format": format})
+
+
+def save_tensors(tensors: dict[str, torch.Tensor], directory: str | os.PathLike, config: dict,
+                 metadata: dict[str, str]) -> Path:
+    """`save_weights` for a state dict as it is (e.g. `crowdfm.models.quantize`'s int8 form), with the
+    safetensors header's `metadata`."""
+    directory = Path(directory)
     json.dumps(config)
     digest = {}
 
     def write(tmp: Path) -> None:
-        save_file(tensors, str(tmp), metadata={"format": format})
+        save_file(tensors, str(tmp), metadata=metadata)
         digest["sha256"] = file_sha256(tmp)
 
     atomic_write(directory / WEIGHTS_FILE, write)

@@ -22,11 +22,15 @@ SCALE_SUFFIX = ".int8_scale"
 """safetensors key suffix of the per-row scales of a quantized tensor"""
 MIN_NUMEL = 65536
 """tensors smaller than this stay float32 (they weigh little and hold biases, codebooks, small heads)"""
-SCHEME = "int8, symmetric per output row, float32 scales; tensors with >= 65536 elements and >= 2 dims"
 
 
-def _quantizable(name: str, value: torch.Tensor, min_numel: int) -> bool:
-    return value.is_floating_point() and value.dim() >= 2 and value.numel() >= min_numel and not name.endswith(SCALE_SUFFIX)
+def scheme(min_numel: int = MIN_NUMEL) -> str:
+    """The storage scheme in words (recorded in the file's header and config.json)."""
+    return f"int8, symmetric per output row, float32 scales; tensors with >= {min_numel} elements and >= 2 dims"
+
+
+def _quantizable(value: torch.Tensor, min_numel: int) -> bool:
+    return value.is_floating_point() and value.dim() >= 2 and value.numel() >= min_numel
 
 
 def quantize_tensors(tensors: dict[str, torch.Tensor], min_numel: int = MIN_NUMEL) -> dict[str, torch.Tensor]:
@@ -35,7 +39,7 @@ def quantize_tensors(tensors: dict[str, torch.Tensor], min_numel: int = MIN_NUME
     for name, value in tensors.items():
         if name.endswith(SCALE_SUFFIX):
             raise ValueError(f"tensor {name!r} already ends with {SCALE_SUFFIX!r}: the state dict is quantized already")
-        if not _quantizable(name, value, min_numel):
+        if not _quantizable(value, min_numel):
             out[name] = value.detach().contiguous()
             continue
         w = value.detach().float().reshape(value.shape[0], -1)  # (rows, rest)
@@ -96,11 +100,11 @@ def quantize_checkpoint(*, source: str, out: str, min_numel: int = MIN_NUMEL) ->
     from pathlib import Path
 
     from safetensors import SafetensorError
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import load_file
 
     from crowdfm.errors import ConfigError
-    from crowdfm.io import atomic_write, file_sha256
-    from crowdfm.models.checkpoint import CONFIG_FILE, HASH_KEY, WEIGHTS_FILE
+    from crowdfm.io import file_sha256
+    from crowdfm.models.checkpoint import CONFIG_FILE, HASH_KEY, WEIGHTS_FILE, save_tensors
 
     src, dest = Path(source), Path(out)
     if isinstance(min_numel, bool) or not isinstance(min_numel, int) or min_numel < 1:
@@ -122,20 +126,12 @@ def quantize_checkpoint(*, source: str, out: str, min_numel: int = MIN_NUMEL) ->
         raise ConfigError(f"{src / CONFIG_FILE}: no \"format\" entry; is this a crowdfm checkpoint?")
     quantized = quantize_tensors(tensors, min_numel)
     error = max_error(tensors, quantized)
-    dest.mkdir(parents=True, exist_ok=True)
-    digest = {}
-
-    def write(tmp: Path) -> None:
-        save_file(quantized, str(tmp), metadata={"format": fmt, "quantized": SCHEME})
-        digest["sha256"] = file_sha256(tmp)
-
-    atomic_write(dest / WEIGHTS_FILE, write)
     meta = dict(saved.get("meta") or {})
-    meta["quantized"] = {"scheme": SCHEME if min_numel == MIN_NUMEL else SCHEME.replace(str(MIN_NUMEL), str(min_numel)),
+    meta["quantized"] = {"scheme": scheme(min_numel),
                          "source_sha256": saved.get(HASH_KEY) or file_sha256(src / WEIGHTS_FILE),
                          "max_weight_error": error}
-    text = json.dumps({**saved, "meta": meta, HASH_KEY: digest["sha256"]}, indent=2) + "\n"
-    atomic_write(dest / CONFIG_FILE, lambda p: p.write_text(text))
+    dest.mkdir(parents=True, exist_ok=True)
+    save_tensors(quantized, dest, {**saved, "meta": meta}, {"format": fmt, "quantized": scheme(min_numel)})
     n_int8 = sum(1 for k in quantized if k.endswith(SCALE_SUFFIX))
     before, after = (src / WEIGHTS_FILE).stat().st_size, (dest / WEIGHTS_FILE).stat().st_size
     print(f"{dest / WEIGHTS_FILE}: {n_int8} of {len(tensors)} tensors in int8, {before / 1e6:.1f} MB -> {after / 1e6:.1f} MB, "

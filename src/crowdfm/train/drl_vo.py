@@ -23,7 +23,6 @@ import json
 import math
 import os
 import signal
-import threading
 import time
 from pathlib import Path
 from typing import Literal
@@ -227,37 +226,8 @@ def write_curve(out: Path, rows: list[dict], every: int) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------------------ training
-def _remember_interrupts(pending: list) -> dict:
-    """Make Ctrl-C (SIGINT) and SIGTERM also append (signal, previous handler) to `pending` before the previous
-    handler raises as before; returns {signal: previous handler} to restore. Python runs finalizers (`__del__`)
-    with exceptions ignored, so an interrupt raised while the main thread is in one is lost and training would go
-    on; the training callback raises a remembered one at the next step (`_on_step`)."""
-    installed = {}
-    if threading.current_thread() is not threading.main_thread():
-        return installed
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        previous = signal.getsignal(signum)
-        if not callable(previous):  # SIG_DFL / SIG_IGN: nothing raises, nothing to remember
-            continue
-
-        def handler(number, frame, previous=previous):
-            pending.append((number, previous))
-            previous(number, frame)
-
-        installed[signum] = previous
-        signal.signal(signum, handler)
-    return installed
-
-
-def raise_pending(pending: list) -> None:
-    """Raise the first interrupt `_remember_interrupts` recorded (one a finalizer swallowed), through its handler."""
-    if pending:
-        number, previous = pending[0]
-        previous(number, None)
-
-
 def _callback(out: Path, rows: list[dict], total: int, checkpoint_every: int, curve_every: int, extractor: str,
-              meta: dict, progress: bool, pending: list | None = None):
+              meta: dict, progress: bool):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -270,7 +240,6 @@ def _callback(out: Path, rows: list[dict], total: int, checkpoint_every: int, cu
             self.clock = (time.perf_counter(), self.num_timesteps)
 
         def _on_step(self) -> bool:
-            raise_pending(pending or [])
             for info in self.locals["infos"]:
                 if "episode" in info:
                     rows.append({"step": self.num_timesteps, "return": round(float(info["episode"]["r"]), 4),
@@ -379,8 +348,6 @@ def train_drl_vo(
 
     vec = make_vec_env(config, torch_threads)
     checkpoint = folder / "checkpoint.zip"
-    pending: list = []
-    handlers = _remember_interrupts(pending)
     try:
         if resume and checkpoint.exists():
             model = PPO.load(checkpoint, env=vec, device=device)
@@ -392,7 +359,7 @@ def train_drl_vo(
                         policy_kwargs=policy_kwargs(extractor), device=device, verbose=0)
             rows = []
         meta = {"trained_by": "crowdfm train-drl-vo", **record}
-        callback, save = _callback(folder, rows, steps, checkpoint_every, curve_every, extractor, meta, progress, pending)
+        callback, save = _callback(folder, rows, steps, checkpoint_every, curve_every, extractor, meta, progress)
         remaining = steps - int(model.num_timesteps)
         start = time.perf_counter()
         done_before = int(model.num_timesteps)
@@ -402,9 +369,6 @@ def train_drl_vo(
     except BaseException:  # Ctrl-C or an error mid-step: SB3's close() would wait for answers that may never come
         _stop_workers(vec)
         raise
-    finally:
-        for signum, previous in handlers.items():
-            signal.signal(signum, previous)
     vec.close()
     elapsed = time.perf_counter() - start
     points = curve(rows, curve_every)
