@@ -1,10 +1,14 @@
-"""The thread policy of every planning process: torch runs `torch_threads` intra-op threads (default 1).
+"""The thread policy of every planning process: torch runs `torch_threads` intra-op threads (default 1), and so do
+the BLAS/OpenMP pools of numpy and scipy (OpenBLAS, through threadpoolctl).
 
 A planning cycle is a few small tensor operations; more threads than cores, or threads that share their cores
 with another job, make OpenMP spin and wait (one median went from 35 ms to 725 ms with a busy neighbour:
 bench/bench_busy.py). So `crowdfm run` and `crowdfm generate-data` pin torch to `torch_threads` threads in
 every process that plans: in this process when it plans itself (`--workers 1`, `--workers 0`) and in each worker
-of a pool. Parallelism comes from processes (`--workers N`), not threads.
+of a pool. Parallelism comes from processes (`--workers N`), not threads. numpy's OpenBLAS is pinned with it:
+left at its default (one thread per core), two `cohan` workers on 2 cores spent 28x the CPU time per cycle in the
+banded Cholesky of their Levenberg-Marquardt steps (627.6 against 33.6 ms median, `bench/bench_cohan.py` with
+OPENBLAS_NUM_THREADS 2 against 1 beside a running bench).
 
     with torch_threads(1):     # set, and restored on exit
         ...
@@ -30,22 +34,28 @@ def check_threads(n, name: str = "torch_threads") -> int:
 
 
 def set_torch_threads(n: int = DEFAULT_TORCH_THREADS) -> int:
-    """Set torch's intra-op thread count to `n`; returns the previous count."""
+    """Set torch's intra-op thread count, and numpy/scipy's BLAS threads, to `n` for the rest of the process;
+    returns torch's previous count."""
     import torch
+    from threadpoolctl import threadpool_limits
 
     previous = torch.get_num_threads()
     torch.set_num_threads(check_threads(n))
+    threadpool_limits(limits=n, user_api="blas")
     return previous
 
 
 @contextmanager
 def torch_threads(n: int = DEFAULT_TORCH_THREADS) -> Iterator[int]:
-    """Run the block with torch at `n` threads; the previous count is restored afterwards."""
+    """Run the block with torch and the BLAS pools at `n` threads; the previous counts are restored afterwards."""
     import torch
+    from threadpoolctl import threadpool_limits
 
-    previous = set_torch_threads(n)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(check_threads(n))
     try:
-        yield n
+        with threadpool_limits(limits=n, user_api="blas"):
+            yield n
     finally:
         torch.set_num_threads(previous)
 

@@ -75,7 +75,14 @@ def test_file_sha256_and_output_folders(tmp_path):
 
 
 def test_torch_threads_sets_and_restores():
+    from threadpoolctl import threadpool_limits
+
     previous = torch.get_num_threads()
+    with threadpool_limits(limits=None, user_api="blas"):  # set_torch_threads pins BLAS too: restored on exit
+        _set_and_restore(previous)
+
+
+def _set_and_restore(previous: int):
     try:
         set_torch_threads(2)
         with torch_threads(1):
