@@ -6,7 +6,7 @@
 On a run's episode traces (the record keeps none: run a cell first), every 0.2 s, each pedestrian within `--near`
 m of the robot is predicted 0.4-2 s ahead by
     cv              constant velocity (the planners' prediction; velocity over the last 0.1 s);
-    react           the simulator's own social force from the robot (`sim.crowd.social_force_pairs`, PEDSIM's
+    react           the simulator's own social force from the robot (`sim.crowd.social_forces`, PEDSIM's
                     weights), integrated at 0.05 s along the robot's *real* future path, relaxing (tau) to the
                     present velocity as the person's desired one;
     react-inferred  the same, relaxing to the desired velocity that explains the present one under the robot's
@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from crowdfm import provenance
 from crowdfm.eval.trace import Trace
-from crowdfm.sim.crowd import CrowdConfig, social_force_pairs
+from crowdfm.sim.crowd import CrowdConfig, social_forces
 
 HORIZONS = (0.4, 0.8, 1.2, 2.0)
 STEP = 0.05  # s, the integration step of the reaction rollouts
@@ -37,14 +37,10 @@ PREDICTORS = ("cv", "react", "react-inferred")
 
 def robot_force(pos: np.ndarray, vel: np.ndarray, robot: np.ndarray, robot_vel: np.ndarray,
                 config: CrowdConfig) -> np.ndarray:
-    """(M, 2) weighted social force of the robot (position, velocity (2,)) on people at pos, vel (M, 2), as
-    `sim.crowd.social_forces` applies it (robot distance scale, neighbour range)."""
-    diff = robot[None] - pos  # (M, 2)
-    near = np.linalg.norm(diff, axis=1) <= config.neighbour_range
-    force = np.zeros_like(pos)
-    if near.any():
-        force[near] = social_force_pairs(diff[near] / config.robot_distance_scale, vel[near] - robot_vel, config)
-    return config.social_weight * force
+    """(M, 2) weighted social force of the robot (position, velocity (2,)) on people at pos, vel (M, 2): the
+    simulator's own `social_forces` with no pedestrian pairs, so only the robot's term is left."""
+    none = np.zeros(0, dtype=np.int64)
+    return social_forces(pos, vel, config, robot_position=robot, robot_velocity=robot_vel, pairs=(none, none))
 
 
 def react(pos: np.ndarray, vel: np.ndarray, robot_path: np.ndarray, inferred: bool, config: CrowdConfig) -> np.ndarray:

@@ -78,21 +78,18 @@ def test_torch_threads_sets_and_restores():
     from threadpoolctl import threadpool_limits
 
     previous = torch.get_num_threads()
-    with threadpool_limits(limits=None, user_api="blas"):  # set_torch_threads pins BLAS too: restored on exit
-        _set_and_restore(previous)
-
-
-def _set_and_restore(previous: int):
-    try:
-        set_torch_threads(2)
-        with torch_threads(1):
-            assert torch.get_num_threads() == 1
-        assert torch.get_num_threads() == 2
-        for bad in (0, True, 1.5):
-            with pytest.raises(ConfigError, match="torch_threads"):
-                set_torch_threads(bad)
-    finally:
-        torch.set_num_threads(previous)
+    # set_torch_threads pins the BLAS pools too: threadpool_limits puts them back on exit
+    with threadpool_limits(limits=None, user_api="blas"):
+        try:
+            set_torch_threads(2)
+            with torch_threads(1):
+                assert torch.get_num_threads() == 1
+            assert torch.get_num_threads() == 2
+            for bad in (0, True, 1.5):
+                with pytest.raises(ConfigError, match="torch_threads"):
+                    set_torch_threads(bad)
+        finally:
+            torch.set_num_threads(previous)
 
 
 @pytest.mark.parametrize("kind", ["flow", "scorer"])

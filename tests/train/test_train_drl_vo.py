@@ -107,4 +107,3 @@ def test_stopping_the_workers_does_not_wait_for_a_step_half_answered():
     threading.Thread(target=lambda: (_stop_workers(vec), done.set()), daemon=True).start()
     assert done.wait(20), "_stop_workers waited for an answer already read"
     assert inner.closed and not any(p.is_alive() for p in inner.processes)
-
