@@ -6,6 +6,7 @@ returns ``Observation.as_dict()``; planners take an ``Observation``.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -111,9 +112,16 @@ class Observation:
     def sanitized(self) -> "Observation":
         """A copy where non-finite points and pedestrian tracks are masked out (documented behaviour of
         every planner: a NaN LiDAR return or track is dropped, never propagated). The robot's own state
-        (heading, goal, velocity, acceleration) must be finite: that raises."""
+        (heading, goal, velocity, acceleration) must be finite: that raises. An observation that is clean already
+        (every real row finite, padded rows zero: what the simulator and `sanitized` itself give) comes back as a
+        shallow copy sharing its arrays, without re-validating the fields: a planning cycle calls this several
+        times (about 0.5 ms each for the full copy on one core)."""
         pm = self.points_mask & np.all(np.isfinite(self.points), axis=1)
         dm = self.peds_mask & np.all(np.isfinite(self.peds), axis=1)
+        if (np.array_equal(pm, self.points_mask) and np.array_equal(dm, self.peds_mask)
+                and not self.points[~pm].any() and not self.peds[~dm].any()):
+            self.validate_finite()
+            return copy.copy(self)
         out = Observation(
             points=np.where(pm[:, None], self.points, 0.0),
             points_mask=pm,

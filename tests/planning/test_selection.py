@@ -141,6 +141,50 @@ def test_build_obstacles_masks_non_finite_and_rejects_bad_robot_state():
         build_obstacles(obs)
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n_pts=st.integers(0, 7), n_peds=st.integers(0, 3),
+       num_static=st.one_of(st.none(), st.integers(0, 12)), num_dynamic=st.one_of(st.none(), st.integers(0, 6)),
+       ghost=st.sampled_from([0.0, 0.6]), dirty=st.booleans())
+def test_nearest_of_the_full_set_is_building_it_again(seed, n_pts, n_peds, num_static, num_dynamic, ghost, dirty):
+    """ObstacleSet.nearest (the planners build the full set once a cycle and cut it) gives exactly the tensors of
+    build_obstacles with those sizes: ties (repeated points), ghosts, NaN rows and padding included."""
+    rng = np.random.default_rng(seed)
+    pts = np.round(rng.uniform(-3, 3, (n_pts, 2)), 1)  # rounded: equal distances occur
+    peds = np.round(rng.uniform(-3, 3, (n_peds, 4)), 1)
+    obs = observation(pts, peds)
+    if dirty and n_pts:
+        obs.points[0] = [np.nan, 0.0]
+    obs.points[7] = [0.2, 0.0]  # a padded slot with a value (masked)
+    full = build_obstacles(obs, ghost_radius=ghost)
+    cut, direct = full.nearest(num_static, num_dynamic), build_obstacles(obs, num_static, num_dynamic, ghost_radius=ghost)
+    assert cut.num_static == direct.num_static
+    assert torch.equal(cut.states, direct.states) and torch.equal(cut.mask, direct.mask)
+
+
+def test_nearest_rejects_bad_sizes():
+    full = build_obstacles(observation([[1.0, 0.0]], []))
+    with pytest.raises(CrowdFMError, match="num_dynamic must be None or an integer >= 0, got -1"):
+        full.nearest(2, -1)
+
+
+def test_sanitized_of_a_clean_observation_shares_its_arrays_and_a_dirty_one_is_copied():
+    clean = observation([[1.0, 0.0]], [[2.0, 0.0, 0.1, 0.0]])
+    again = clean.sanitized()
+    assert again is not clean and again.points is clean.points  # nothing to mask: a shallow copy
+    for name, value in clean.as_dict().items():
+        np.testing.assert_array_equal(getattr(again, name), value)
+    dirty = observation([[1.0, 0.0]], [])
+    dirty.points[5] = [3.0, 3.0]  # a value in a padded (masked) row is zeroed in the copy, not in the original
+    out = dirty.sanitized()
+    assert out.points is not dirty.points and not out.points[5].any() and dirty.points[5].any()
+    dirty.peds[0], dirty.peds_mask[0] = [np.nan, 0.0, 0.0, 0.0], True  # a NaN track is masked in the copy
+    out = dirty.sanitized()
+    assert not out.peds_mask[0] and dirty.peds_mask[0] and not out.peds[0].any()
+    clean.velocity[0] = np.nan  # the robot's state is checked on the fast path too
+    with pytest.raises(CrowdFMError, match="velocity"):
+        clean.sanitized()
+
+
 def test_nearest_rows_matches_sort():
     rng = np.random.default_rng(4)
     pts = rng.normal(size=(30, 2)).astype(np.float32)

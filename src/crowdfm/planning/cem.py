@@ -176,7 +176,8 @@ class CEMPlanner:
         out = self._optimise(observation, warm)
         choice = self.cost.select(out.coeffs, out.costs, out.scene)  # the elites are sorted free first, by J
         coeffs, best = choice.candidates.numpy(), choice.index
-        safe, clearance_now = plan_safety(coeffs[best], observation, self.config.safety, self.config.robot, self.basis)
+        safe, clearance_now = plan_safety(coeffs[best], observation, self.config.safety, self.config.robot, self.basis,
+                                          out.scene.obstacles)
         self._previous = coeffs[best].astype(np.float64)
         costs = np.concatenate([out.costs.numpy(), np.full(len(coeffs) - len(out.costs), np.inf, np.float32)])
         return Plan(
@@ -220,9 +221,9 @@ class CEMPlanner:
         t_start = time.perf_counter()
         timings = {"obstacles": 0.0, "sampling": 0.0, "projection": 0.0, "scoring": 0.0}
         obs = observation.sanitized()
-        proj_obs = cfg.safety.obstacles(obs, pcfg.num_static, pcfg.num_dynamic)
-        proj_radii = cfg.safety.distance(proj_obs, "projection", cfg.robot)  # (O,)
         scene = self.cost.scene(obs)  # every obstacle: the costs
+        proj_obs = scene.obstacles.nearest(pcfg.num_static, pcfg.num_dynamic)  # the projection's nearest
+        proj_radii = cfg.safety.distance(proj_obs, "projection", cfg.robot)  # (O,)
         filter_scene = self.cost.scene(obs, proj_obs)  # the projection's obstacles: PRIEST's filter before it
         init = initial_state(obs)
         t = time.perf_counter()

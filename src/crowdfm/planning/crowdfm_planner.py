@@ -41,7 +41,7 @@ from crowdfm.observation import Observation
 from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.planning.base import Plan, register_planner
 from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
-from crowdfm.planning.obstacles import nearest_rows
+from crowdfm.planning.obstacles import ObstacleSet, nearest_rows
 from crowdfm.planning.projection import Projection, ProjectionConfig, initial_state
 from crowdfm.planning.selection import Clearance, CostConfig, CostFunction, SafetyModel, plan_safety
 from crowdfm.robot import RobotSpec
@@ -191,11 +191,14 @@ class CrowdFMPlanner:
 
     @torch.inference_mode()  # no autograd bookkeeping at all: ~7% off the U-Net's forward on a CPU
     def candidates(self, obs: Observation, generator: torch.Generator | None = None,
-                   timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+                   timings: dict | None = None, obstacles: ObstacleSet | None = None,
+                   ) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """Steps 1-3 of a cycle on a sanitized observation: K candidates (K, 2, n+1) (ego frame, metres), their
         projection residuals (K,) (zeros without projection) and the model inputs. `generator` defaults to the
-        planner's own; `timings` (ms per stage) is filled in when given."""
+        planner's own; `timings` (ms per stage) is filled in when given; `obstacles`: `config.safety.obstacles(obs)`
+        (every slot) when the caller has it, else built here (guidance and projection take their nearest)."""
         cfg, timings = self.config, {} if timings is None else timings
+        everything = cfg.safety.obstacles(obs) if obstacles is None else obstacles
         t0 = time.perf_counter()
         inputs = observation_batch([self._model_view(obs)])
         context = self.encode(inputs)
@@ -204,7 +207,7 @@ class CrowdFMPlanner:
         t0 = time.perf_counter()
         guidance = None
         if cfg.guidance.scale > 0:
-            near = cfg.safety.obstacles(obs, cfg.guidance.max_points, None)  # the nearest points, every pedestrian
+            near = everything.nearest(cfg.guidance.max_points, None)  # the nearest points, every pedestrian
             guidance = CollisionGuidance(cfg.guidance, near, cfg.safety.distance(near, "guidance", cfg.robot))
         noise = draw_noise(self.model, cfg.num_samples, generator or self.generator)  # (K, 2, n+1): one draw
 
@@ -220,7 +223,8 @@ class CrowdFMPlanner:
 
         t0 = time.perf_counter()
         if cfg.project:
-            parts = self._parts(lambda c: project_candidates(self.projection, c, obs, cfg.safety), xi.chunk(cfg.split))
+            parts = self._parts(lambda c: project_candidates(self.projection, c, obs, cfg.safety, everything),
+                                xi.chunk(cfg.split))
             xi, residual = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         else:
             residual = torch.zeros(len(xi))
@@ -244,10 +248,11 @@ class CrowdFMPlanner:
         t_total = time.perf_counter()
         obs = observation.sanitized()  # NaN points/tracks masked; a NaN robot state raises
         timings: dict[str, float] = {}
-        xi, residual, inputs = self.candidates(obs, timings=timings)
+        everything = self.config.safety.obstacles(obs)  # (O,) every point and pedestrian, once a cycle
+        xi, residual, inputs = self.candidates(obs, timings=timings, obstacles=everything)
 
         t0 = time.perf_counter()
-        scene = self.cost.scene(obs)  # every point and pedestrian
+        scene = self.cost.scene(obs, everything)
         if self.scorer is not None:
             rank = -self.score(inputs, xi[None])[0]  # (K,) minus the logits
         else:
@@ -255,13 +260,15 @@ class CrowdFMPlanner:
         return choose_plan(obs, xi, residual, rank, scene, self.cost, timings, t0, t_total)
 
 
-def project_candidates(projection: Projection, xi: torch.Tensor, obs: Observation,
-                       safety: SafetyModel) -> tuple[torch.Tensor, torch.Tensor]:
+def project_candidates(projection: Projection, xi: torch.Tensor, obs: Observation, safety: SafetyModel,
+                       obstacles: ObstacleSet | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The PRIEST projection of candidates xi (K, 2, n+1) (ego frame) on a sanitized observation: the nearest
     `num_static` points and `num_dynamic` pedestrians of the projection's config at the safety model's projection
-    distances, the initial state pinned -> (projected (K, 2, n+1), residual (K,))."""
+    distances, the initial state pinned -> (projected (K, 2, n+1), residual (K,)). `obstacles`:
+    `safety.obstacles(obs)` (every slot) when the caller has it, else built here."""
     cfg = projection.config
-    near = safety.obstacles(obs, cfg.num_static, cfg.num_dynamic)
+    everything = safety.obstacles(obs) if obstacles is None else obstacles
+    near = everything.nearest(cfg.num_static, cfg.num_dynamic)
     xi, residual, _ = projection.project(xi, initial_state(obs), near.states, near.mask,
                                          safety.distance(near, "projection", projection.robot))
     return xi, residual
@@ -278,7 +285,7 @@ def choose_plan(obs: Observation, xi: torch.Tensor, residual: torch.Tensor, rank
     timings["selection"] = _ms(t_selection)
     timings["total"] = _ms(t_total)
     coeffs, best = choice.candidates.numpy(), choice.index
-    safe, clearance_now = plan_safety(coeffs[best], obs, cost.safety, cost.robot)
+    safe, clearance_now = plan_safety(coeffs[best], obs, cost.safety, cost.robot, obstacles=scene.obstacles)
     costs = np.concatenate([rank.numpy(), np.full(len(coeffs) - len(rank), np.inf, np.float32)])
     return Plan(
         coeffs=coeffs[best],

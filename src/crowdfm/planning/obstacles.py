@@ -33,6 +33,24 @@ class ObstacleSet:
         """Positions at `times` (N,): (..., O, N, 2)."""
         return predict(self.states, times)
 
+    def nearest(self, num_static: int | None, num_dynamic: int | None) -> "ObstacleSet":
+        """The set `build_obstacles(obs, num_static, num_dynamic)` gives, cut from this one, which must hold every
+        point and track slot of `obs` (num_static = num_dynamic = None, as `build_obstacles` sorts them: nearest
+        first in each group, masked rows last and zero): the first rows of each group, padded with masked zero
+        rows. The same tensors as building it again, without sorting the observation once more."""
+        for name, value in (("num_static", num_static), ("num_dynamic", num_dynamic)):
+            if value is not None and not (isinstance(value, int) and value >= 0):
+                raise CrowdFMError(f"{name} must be None or an integer >= 0, got {value!r}")
+        groups = ((slice(0, self.num_static), num_static), (slice(self.num_static, None), num_dynamic))
+        states, masks = [], []
+        for rows, k in groups:
+            s, m = self.states[..., rows, :], self.mask[..., rows]
+            k = s.shape[-2] if k is None else k
+            pad = max(k - s.shape[-2], 0)
+            states.append(torch.nn.functional.pad(s[..., :k, :], (0, 0, 0, pad)))
+            masks.append(torch.nn.functional.pad(m[..., :k], (0, pad)))
+        return ObstacleSet(torch.cat(states, dim=-2), torch.cat(masks, dim=-1), states[0].shape[-2])
+
 
 def predict(states: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
     """Constant-velocity prediction: states (..., O, 4) [x, y, vx, vy], times (N,) -> positions (..., O, N, 2)."""

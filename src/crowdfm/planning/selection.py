@@ -425,15 +425,16 @@ class Choice:
 
 # ---------------------------------------------------------------------------------------------- Plan.safe
 def plan_safety(coeffs, obs: Observation, safety: SafetyModel = SafetyModel(), robot: RobotSpec = RobotSpec(),
-                basis: BernsteinBasis = DEFAULT_BASIS) -> tuple[bool, float]:
+                basis: BernsteinBasis = DEFAULT_BASIS, obstacles: ObstacleSet | None = None) -> tuple[bool, float]:
     """The one definition of `Plan.safe`: the chosen trajectory coeffs (2, n+1) (ego frame) keeps the world's
     contact distance (robot radius + body) from every point of `obs` and every tracked pedestrian predicted at
     constant velocity, at every basis time within `safety.safe_horizon` seconds. Returns (safe, clearance m);
-    non-finite coefficients are unsafe. `obs` is sanitized here (NaN points and tracks dropped)."""
+    non-finite coefficients are unsafe. `obs` is sanitized here (NaN points and tracks dropped). `obstacles`:
+    `safety.obstacles(obs)` when the caller has it already (a `Scene`'s), else built here."""
     c = np.asarray(coeffs, np.float64)
     if c.shape != (2, basis.num_coeffs) or not np.all(np.isfinite(c)):
         return False, float("-inf")
-    obstacles = safety.obstacles(obs.sanitized(), None, None)
+    obstacles = safety.obstacles(obs.sanitized(), None, None) if obstacles is None else obstacles
     keep = basis.times <= safety.safe_horizon + 1e-9
     times = torch.as_tensor(basis.times[keep])
     positions = torch.as_tensor((basis.P[keep] @ c.T)[None])  # (1, N', 2)
