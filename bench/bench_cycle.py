@@ -1,11 +1,11 @@
 """One full planning cycle of the Crowd-FM planners on real simulator observations, stage by stage.
 
     python bench/bench_cycle.py [--world plaza] [--cycles 300] [--threads 2 1] [--checkpoint DIR]
-        [--planners crowdfm cem cem:priest crowdfm:steps=2,checkpoint=runs/flow_rf]
+        [--planners crowdfm crowdfm-fast cem cem:priest crowdfm:steps=3]
 
 A planner is NAME, NAME:PRESET (cem:priest, `CEMConfig.preset`) or NAME:KEY=VALUE,... (fields of its config, as
-`crowdfm run --planner-config` takes them; the crowdfm family gets `--checkpoint` and `--candidates` unless the
-spec sets them). Each planner (crowdfm, cfm, cfm-noguide, crowdfm-scorer; K = 64 by default) drives the robot itself in the world,
+`crowdfm run --planner-config` takes them; the crowdfm family gets `--candidates`, and `--checkpoint` when given,
+unless the spec sets them). Each planner (crowdfm, cfm, cfm-noguide, crowdfm-scorer, crowdfm-fast; K = 64 by default) drives the robot itself in the world,
 through the runner's own episode loop (`crowdfm.eval.runner.simulate_episode`), for `--cycles` planning cycles
 (episodes of seed S, S+1, ... capped at that many cycles of time limit). A thin wrapper around the planner
 records each cycle's `Plan.timings` (encode / flow / projection / selection / total, the planner's own clocks)
@@ -36,11 +36,10 @@ from timing import drive_cycles
 
 from crowdfm import provenance
 from crowdfm.observation import Observation
-from crowdfm.paths import WEIGHTS_DIR
 from crowdfm.eval.runner import build_planner, parse_overrides
 from crowdfm.planning.base import Plan, make_planner
 
-PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-scorer")
+PLANNERS = ("crowdfm", "cfm", "cfm-noguide", "crowdfm-scorer", "crowdfm-fast")
 """the crowdfm family: the default planners, and the names that take a flow checkpoint and K"""
 STAGES = ("encode", "flow", "projection", "selection", "total")
 TARGET_MS = 20.0
@@ -65,12 +64,6 @@ class Recorder:
         self.cpu_ms.append((time.process_time() - start) * 1e3)
         self.timings.append(plan.timings)
         return plan
-
-
-def default_checkpoint() -> str:
-    """The shipped flow weights, or the development checkpoint runs/flow_dev when none ship yet."""
-    shipped = WEIGHTS_DIR / "flow"
-    return str(shipped if (shipped / "model.safetensors").exists() else ROOT.parent / "runs" / "flow_dev")
 
 
 def planner_from_spec(spec: str, flow_defaults: dict):
@@ -122,15 +115,16 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=300, help="planning cycles per planner and thread count")
     parser.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch thread counts to measure")
     parser.add_argument("--planners", nargs="+", default=list(PLANNERS))
-    parser.add_argument("--checkpoint", default=None, help="flow checkpoint folder (default: shipped, else runs/flow_dev)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="flow checkpoint folder for every crowdfm-family name (default: each name's own shipped flow)")
     parser.add_argument("--candidates", type=int, default=64, help="K, flow samples per cycle")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--warmup", type=int, default=5, help="first cycles left out of the stage medians")
     args = parser.parse_args()
-    checkpoint = args.checkpoint or default_checkpoint()
+    checkpoint = args.checkpoint or "each name's own"
     # Field overrides, not a CrowdFMConfig: a config passed to make_planner is used as it is, which would give
     # every name the same pipeline (the registered names differ only in their defaults).
-    flow_defaults = {"checkpoint": checkpoint, "num_samples": args.candidates}
+    flow_defaults = {"num_samples": args.candidates, **({"checkpoint": args.checkpoint} if args.checkpoint else {})}
     machine = provenance.machine()
     print(f"machine: {machine['platform']} | {machine['processor']} | {machine['cpu_count']} CPUs | "
           f"torch {machine['torch']} | load {machine['load_average'][0]:.1f} at start (a loaded machine gives upper bounds)")

@@ -48,6 +48,7 @@ def main(argv=None) -> None:
     ap.add_argument("--points", type=int, default=9)
     ap.add_argument("--warmup", type=float, default=15.0)
     ap.add_argument("--horizon", type=float, default=30.0)
+    ap.add_argument("--json", default=None, help="where to write the JSON (default bench/results/bench_standing.json)")
     args = ap.parse_args(argv)
     machine = provenance.machine()
     horizons = tuple(h for h in HORIZONS if h <= args.horizon) or (args.horizon,)
@@ -78,7 +79,7 @@ def main(argv=None) -> None:
     print(f"touched within {', '.join(f'{h:g}' for h in horizons)} s of standing; seeds 0-{args.seeds - 1}, "
           f"{args.points} route points, {args.warmup:g} s warm-up; load average {machine['load_average'][0]:.1f}"
           f" -> {machine['load_average_end'][0]:.1f} on {machine['cpu_count']} CPUs")
-    out = Path(__file__).resolve().parent / "results" / "bench_standing.json"
+    out = Path(args.json) if args.json else Path(__file__).resolve().parent / "results" / "bench_standing.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     settings = {"command": "python bench/bench_standing.py " + " ".join(sys.argv[1:] if argv is None else argv),
                 "seeds": args.seeds, "points": args.points, "warmup": args.warmup, "horizon": args.horizon,

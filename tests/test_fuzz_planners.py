@@ -31,7 +31,7 @@ from crowdfm.planning.crowdsurfer_planner import SHIPPED_CROWDSURFER, CrowdSurfe
 from crowdfm.trajectory import DEFAULT_BASIS
 
 PLANNERS = available_planners()
-FLOW = {"cfm", "cfm-noguide", "crowdfm", "crowdfm-scorer"}
+FLOW = {"cfm", "cfm-noguide", "crowdfm", "crowdfm-scorer", "crowdfm-fast"}
 SLOW = FLOW | {"cem", "crowdsurfer"}  # ~40 ms (flow) to ~100 ms (cem, crowdsurfer) a plan on an idle core, several
 # times that on a loaded one
 SCALE = float(os.environ.get("CROWDFM_FUZZ_SCALE", "1"))

@@ -11,7 +11,8 @@ from crowdfm.models.flow import sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
 from crowdfm.models.scorer_checkpoint import load_scorer
-from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW, SHIPPED_SCORER, CrowdFMConfig
+from crowdfm.models.flow import draw_noise
+from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW, SHIPPED_REFLOW, SHIPPED_SCORER, CrowdFMConfig
 from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
 from crowdfm.planning.obstacles import build_obstacles
 from crowdfm.trajectory import DEFAULT_BASIS
@@ -70,3 +71,39 @@ def test_shipped_weights_are_small_and_load_through_the_planner():
     scored = make_planner("crowdfm-scorer")  # the shipped scorer loads too
     assert scored.scorer is not None and scored.plan(Observation.empty()).safe
     assert plan.waypoints[-1, 0] > 1.0  # open space: it goes forward, towards the goal
+
+
+def test_the_reflowed_flow_gives_the_5_step_samples_in_2_steps():
+    """What the reflow is for (`crowdfm-fast`): from the same noise, the shipped reflowed flow at 2 Euler steps lands
+    within 0.1 m (mean waypoint distance) of every sample of the shipped flow at 5 steps; the shipped flow itself at
+    2 steps does not (median 0.13 m, up to 0.42 m when this was written)."""
+    obs = Observation.empty(goal=(6.0, 1.0), velocity=(0.5, 0.0))
+    obs.points[:3] = [[2.0, 0.0], [2.0, 0.2], [2.0, -0.2]]
+    obs.points_mask[:3] = True
+    obs.peds[0] = [3.0, 2.0, 0.0, -0.8]
+    obs.peds_mask[0] = True
+    teacher, student = load_model(SHIPPED_FLOW).eval(), load_model(SHIPPED_REFLOW).eval()
+    inputs = observation_batch([obs])
+    noise = draw_noise(teacher, 64, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        def positions(model, steps):
+            xi = sample(model, model.encode(inputs), 64, steps=steps, generator=None, noise=noise)[0]  # (64, 2, n+1)
+            return DEFAULT_BASIS.positions(xi.numpy())  # (64, N, 2)
+
+        reference = positions(teacher, 5)
+        reflowed = np.linalg.norm(positions(student, 2) - reference, axis=-1).mean(axis=-1)  # (64,)
+        teacher_2 = np.linalg.norm(positions(teacher, 2) - reference, axis=-1).mean(axis=-1)
+    assert reflowed.max() < 0.1
+    assert np.median(teacher_2) > 0.1
+
+
+def test_crowdfm_fast_is_crowdfm_with_the_reflowed_flow_at_2_steps():
+    from crowdfm.planning.base import make_planner
+    from crowdfm.planning.crowdfm_planner import FAST_CHOICE
+
+    assert (SHIPPED_REFLOW / "model.safetensors").stat().st_size < 5e6
+    fast, full = make_planner("crowdfm-fast"), make_planner("crowdfm")
+    assert fast.config.steps == 2 and fast.config.checkpoint == str(SHIPPED_REFLOW)
+    assert fast.config == CrowdFMConfig(**{**full.config.__dict__, **FAST_CHOICE})
+    plan = fast.plan(Observation.empty())
+    assert plan.safe and plan.waypoints[-1, 0] > 1.0  # open space: forward, towards the goal

@@ -75,6 +75,7 @@ _LAZY: dict[str, str] = {
     "cfm-noguide": "crowdfm.planning.crowdfm_planner",
     "crowdfm": "crowdfm.planning.crowdfm_planner",
     "crowdfm-scorer": "crowdfm.planning.crowdfm_planner",
+    "crowdfm-fast": "crowdfm.planning.crowdfm_planner",
     "crowdsurfer": "crowdfm.planning.crowdsurfer_planner",
     "drl-vo": "crowdfm.planning.drl_vo",
 }

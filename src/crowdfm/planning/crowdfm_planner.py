@@ -18,6 +18,8 @@ Registered names (the paper's ablations):
     cfm-noguide   the same with lambda = 0
     crowdfm         flow + guidance + projection + cost-function selection, with CROWDFM_SAFETY (the shipped pipeline)
     crowdfm-scorer  the same, selecting with the shipped learned scorer (the paper's selection; see SELECTOR_CHOICE)
+    crowdfm-fast    crowdfm with the reflowed flow (SHIPPED_REFLOW) at 2 steps, guidance at the predicted endpoint:
+                    two U-Net passes a cycle instead of five (see FAST_CHOICE)
 A name only sets defaults (projection, guidance, selector, safety): a `config` passed to it is used as it is, and
 fields given as keywords override either (`make_planner("crowdfm", selector="scorer")` selects with the scorer).
 """
@@ -55,6 +57,9 @@ MAX_SPLIT = 8
 """the most threads a cycle's candidates may be split over"""
 
 SHIPPED_FLOW = WEIGHTS_DIR / "flow"
+SHIPPED_REFLOW = WEIGHTS_DIR / "flow_reflow"
+"""the shipped flow reflowed on its own 5-step samples (`crowdfm train-flow --init shipped --reflow-steps 5`, README
+"The shipped weights"): the same samples in 1-2 steps; `crowdfm-fast` samples it in 2"""
 SHIPPED_SCORER = WEIGHTS_DIR / "scorer"
 KEEP_GOING_MIN_SPEED = 0.2
 """m/s: below it `keep_going` adds no constant-velocity candidate (`crowdfm.data.human.HumanConfig.stationary_speed`:
@@ -338,3 +343,14 @@ p = 0.76), cumberland_35 88 against 100 (0 : 12, p = 0.0005); over the three wor
 
 _variant("crowdfm", selector=SELECTOR_CHOICE, safety=CROWDFM_SAFETY)
 _variant("crowdfm-scorer", selector="scorer", safety=CROWDFM_SAFETY)
+
+FAST_CHOICE = dict(checkpoint=str(SHIPPED_REFLOW), steps=2, guidance=GuidanceConfig(scale=50.0, at="endpoint"))
+"""what `crowdfm-fast` changes in `crowdfm`. `crowdfm eval-flow --samples 200` (README "A faster cycle"):
+guidance + projection collision-free 0.807 and best-of-K 0.096 m against the 5-step pipeline's 0.777 and 0.102
+(at 2 steps with the guidance as `crowdfm` has it, lambda 100 at the current sample: 0.684 and 0.115). Closed loop,
+paired with the benchmark of record's `crowdfm` on seeds 1000-1049: lobby_35 46 against 50 (only crowdfm 4 : 0,
+exact McNemar p = 0.125), freiburg_35 37 against 36 (7 : 8, p = 1), cumberland_35 46 against 50 (4 : 0,
+p = 0.125); 15 : 8 over the three (p = 0.21). Not shown worse, but 7 fewer successes in 150: so it is not the
+default."""
+
+_variant("crowdfm-fast", selector=SELECTOR_CHOICE, safety=CROWDFM_SAFETY, **FAST_CHOICE)
