@@ -32,10 +32,24 @@ def temp_path(path: str | os.PathLike) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
+def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The KeyboardInterrupt (Ctrl-C, or the CLI's SIGTERM subclass) that `exc` replaced while it was being handled,
+    if any. A writer's cleanup can raise over the interrupt: torch.save's zip writer, interrupted mid-write, fails
+    on exit with "unexpected pos"; the caller should still see the stop, not that error."""
+    seen, cause = set(), exc.__context__
+    while cause is not None and id(cause) not in seen and not isinstance(exc, KeyboardInterrupt):
+        if isinstance(cause, KeyboardInterrupt):
+            return cause
+        seen.add(id(cause))
+        cause = cause.__context__
+    return None
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any], fsync: bool = False) -> Path:
     """Call write(tmp) for this process's temporary file beside `path`, then rename it onto `path` (os.replace):
     readers see the old file or the new one, never half of one. The folder is created if needed; on any
-    failure (an exception, KeyboardInterrupt) the temporary file is removed and `path` is left as it was.
+    failure (an exception, KeyboardInterrupt) the temporary file is removed and `path` is left as it was. An
+    interrupt that the writer's own cleanup turned into another error is raised as the interrupt.
     `fsync`: flush the file and the folder entry to disk as well (survives a power cut, not only a kill)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -46,8 +60,11 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], Any], fsync: b
             with open(tmp, "rb") as f:
                 os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        interrupt = _interrupt_behind(exc)
+        if interrupt is not None:
+            raise interrupt from None
         raise
     if fsync:
         dir_fd = os.open(path.parent, os.O_RDONLY)

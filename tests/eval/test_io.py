@@ -48,6 +48,37 @@ def test_atomic_write_replaces_whole_files_and_cleans_up_on_failure(tmp_path):
     assert json.loads(path.read_text()) == [2]
 
 
+def test_an_interrupt_that_the_writers_cleanup_turned_into_an_error_stays_an_interrupt(tmp_path):
+    """torch.save interrupted by Ctrl-C mid-write: its zip writer's exit raises RuntimeError ("unexpected pos") over
+    the KeyboardInterrupt, and the CLI then printed a traceback and exit status 1 instead of its one-line stop (130)."""
+    from crowdfm.cli import Terminated
+
+    class ZipWriter:  # like torch's: the exit finalises the archive, and fails when the write was cut short
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 2103232 vs 2103120")
+
+    path = tmp_path / "checkpoint.zip"
+    for interrupt in (KeyboardInterrupt, Terminated):
+        def cut(tmp, interrupt=interrupt):
+            with ZipWriter():
+                tmp.write_bytes(b"PK half")
+                raise interrupt
+
+        with pytest.raises(interrupt):
+            atomic_write(path, cut)
+        assert list(tmp_path.iterdir()) == []  # nothing half-written left
+
+    def plain_error(tmp):
+        with ZipWriter():
+            pass
+
+    with pytest.raises(RuntimeError, match="unexpected pos"):  # no interrupt behind it: the error itself
+        atomic_write(path, plain_error)
+
+
 def test_remove_stale_temporaries_keeps_live_writers(tmp_path):
     dead = tmp_path / f".trace.npz.{_dead_pid()}.tmp"
     unnamed = tmp_path / "shard_00001.h5.tmp"
