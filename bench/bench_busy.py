@@ -78,6 +78,7 @@ def main() -> None:
                         help="torch thread counts (0: torch's default, i.e. no thread policy)")
     parser.add_argument("--warmup", type=int, default=3, help="first cycles left out (not counted in --budget)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
+    parser.add_argument("--json", default=None, help="where to write the JSON (default bench/results/bench_busy.json)")
     args = parser.parse_args()
     default_threads = torch.get_num_threads()
     machine = provenance.machine()  # torch_threads: the default
@@ -90,7 +91,7 @@ def main() -> None:
     header = f"{'threads':>8} {'neighbour':>10} {'cycles':>7} {'median':>8} {'p99':>8} {'busy/idle':>10}"
     print(header)
     print("-" * len(header), flush=True)
-    rows, out = [], ROOT / "results" / "bench_busy.json"
+    rows, out = [], Path(args.json) if args.json else ROOT / "results" / "bench_busy.json"
     for threads in args.threads:
         n = threads or default_threads
         idle = None
