@@ -36,8 +36,10 @@ def _interrupt_behind(exc: BaseException) -> KeyboardInterrupt | None:
     """The KeyboardInterrupt (Ctrl-C, or the CLI's SIGTERM subclass) that `exc` replaced while it was being handled,
     if any. A writer's cleanup can raise over the interrupt: torch.save's zip writer, interrupted mid-write, fails
     on exit with "unexpected pos"; the caller should still see the stop, not that error."""
+    if isinstance(exc, KeyboardInterrupt):
+        return None  # the interrupt itself: raised as it is
     seen, cause = set(), exc.__context__
-    while cause is not None and id(cause) not in seen and not isinstance(exc, KeyboardInterrupt):
+    while cause is not None and id(cause) not in seen:
         if isinstance(cause, KeyboardInterrupt):
             return cause
         seen.add(id(cause))

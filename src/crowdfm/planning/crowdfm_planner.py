@@ -345,7 +345,8 @@ _variant("crowdfm", selector=SELECTOR_CHOICE, safety=CROWDFM_SAFETY)
 _variant("crowdfm-scorer", selector="scorer", safety=CROWDFM_SAFETY)
 
 FAST_CHOICE = dict(checkpoint=str(SHIPPED_REFLOW), steps=2, guidance=GuidanceConfig(scale=50.0, at="endpoint"))
-"""what `crowdfm-fast` changes in `crowdfm`. `crowdfm eval-flow --samples 200` (README "A faster cycle"):
+"""what `crowdfm-fast` changes in `crowdfm`. `crowdfm eval-flow --samples 200` (README "`crowdfm-fast`: the reflowed
+flow at 2 steps", which also has its cycle time: 20.6 ms against 39.6 on one quiet core):
 guidance + projection collision-free 0.807 and best-of-K 0.096 m against the 5-step pipeline's 0.777 and 0.102
 (at 2 steps with the guidance as `crowdfm` has it, lambda 100 at the current sample: 0.684 and 0.115). Closed loop,
 paired with the benchmark of record's `crowdfm` on seeds 1000-1049: lobby_35 46 against 50 (only crowdfm 4 : 0,
