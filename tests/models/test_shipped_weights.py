@@ -7,11 +7,10 @@ import pytest
 import torch
 
 from crowdfm.models.checkpoint import load_model
-from crowdfm.models.flow import sample
+from crowdfm.models.flow import draw_noise, sample
 from crowdfm.models.inputs import observation_batch
 from crowdfm.observation import Observation
 from crowdfm.models.scorer_checkpoint import load_scorer
-from crowdfm.models.flow import draw_noise
 from crowdfm.planning.crowdfm_planner import SHIPPED_FLOW, SHIPPED_REFLOW, SHIPPED_SCORER, CrowdFMConfig
 from crowdfm.planning.guidance import CollisionGuidance, GuidanceConfig
 from crowdfm.planning.obstacles import build_obstacles
@@ -23,12 +22,18 @@ GOLDEN = {  # guidance scale -> end points (K=4, 2) of the samples for generator
 }
 
 
-def golden_endpoints(scale: float) -> np.ndarray:
+def golden_observation() -> Observation:
+    """Three points ahead, a pedestrian crossing from the left, the robot at 0.5 m/s."""
     obs = Observation.empty(goal=(6.0, 1.0), velocity=(0.5, 0.0))
     obs.points[:3] = [[2.0, 0.0], [2.0, 0.2], [2.0, -0.2]]
     obs.points_mask[:3] = True
     obs.peds[0] = [3.0, 2.0, 0.0, -0.8]
     obs.peds_mask[0] = True
+    return obs
+
+
+def golden_endpoints(scale: float) -> np.ndarray:
+    obs = golden_observation()
     model = load_model(SHIPPED_FLOW).eval()
     inputs = observation_batch([obs])
     config = CrowdFMConfig(guidance=GuidanceConfig(scale=scale))
@@ -77,11 +82,7 @@ def test_the_reflowed_flow_gives_the_5_step_samples_in_2_steps():
     """What the reflow is for (`crowdfm-fast`): from the same noise, the shipped reflowed flow at 2 Euler steps lands
     within 0.1 m (mean waypoint distance) of every sample of the shipped flow at 5 steps; the shipped flow itself at
     2 steps does not (median 0.13 m, up to 0.42 m when this was written)."""
-    obs = Observation.empty(goal=(6.0, 1.0), velocity=(0.5, 0.0))
-    obs.points[:3] = [[2.0, 0.0], [2.0, 0.2], [2.0, -0.2]]
-    obs.points_mask[:3] = True
-    obs.peds[0] = [3.0, 2.0, 0.0, -0.8]
-    obs.peds_mask[0] = True
+    obs = golden_observation()
     teacher, student = load_model(SHIPPED_FLOW).eval(), load_model(SHIPPED_REFLOW).eval()
     inputs = observation_batch([obs])
     noise = draw_noise(teacher, 64, torch.Generator().manual_seed(0))

@@ -38,9 +38,7 @@ class ObstacleSet:
         point and track slot of `obs` (num_static = num_dynamic = None, as `build_obstacles` sorts them: nearest
         first in each group, masked rows last and zero): the first rows of each group, padded with masked zero
         rows. The same tensors as building it again, without sorting the observation once more."""
-        for name, value in (("num_static", num_static), ("num_dynamic", num_dynamic)):
-            if value is not None and not (isinstance(value, int) and value >= 0):
-                raise CrowdFMError(f"{name} must be None or an integer >= 0, got {value!r}")
+        _check_sizes(num_static, num_dynamic)
         groups = ((slice(0, self.num_static), num_static), (slice(self.num_static, None), num_dynamic))
         states, masks = [], []
         for rows, k in groups:
@@ -50,6 +48,13 @@ class ObstacleSet:
             states.append(torch.nn.functional.pad(s[..., :k, :], (0, 0, 0, pad)))
             masks.append(torch.nn.functional.pad(m[..., :k], (0, pad)))
         return ObstacleSet(torch.cat(states, dim=-2), torch.cat(masks, dim=-1), states[0].shape[-2])
+
+
+def _check_sizes(num_static, num_dynamic) -> None:
+    """How many points / tracks to keep: None (all) or an integer >= 0, else CrowdFMError naming the argument."""
+    for name, value in (("num_static", num_static), ("num_dynamic", num_dynamic)):
+        if value is not None and not (isinstance(value, int) and value >= 0):
+            raise CrowdFMError(f"{name} must be None or an integer >= 0, got {value!r}")
 
 
 def predict(states: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
@@ -99,9 +104,7 @@ def build_obstacles(
         return ObstacleSet(one.states[0], one.mask[0], one.num_static)
     if len(observation) == 0:
         raise CrowdFMError("build_obstacles needs at least one observation, got an empty list")
-    for name, value in (("num_static", num_static), ("num_dynamic", num_dynamic)):
-        if value is not None and not (isinstance(value, int) and value >= 0):
-            raise CrowdFMError(f"{name} must be None or an integer >= 0, got {value!r}")
+    _check_sizes(num_static, num_dynamic)
     states, masks = [], []
     for obs in observation:
         obs = obs.sanitized()
